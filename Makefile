@@ -1,0 +1,48 @@
+# Two set-up commands (see README): `make repro` and `make test`. Everything else is optional.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | sha256sum | cut -c1-12)
+# Debian packages the Python wheels need at run time (OpenCV's GL and GLib libraries).
+DEBIAN_PACKAGES := libgl1 libglib2.0-0
+export OMP_NUM_THREADS ?= 1
+export MLFLOW_DISABLE_TELEMETRY := true
+
+.PHONY: install system-deps repro test ui lock clean-venv
+
+install: system-deps $(STAMP)
+
+system-deps:
+	@missing=""; for p in $(DEBIAN_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	fi
+
+$(STAMP): requirements.lock pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.lock
+	$(PY) -m pip install -q --no-deps -e .
+	rm -f $(VENV)/.installed-* && touch $@
+
+repro: install
+	PATH=$(abspath $(VENV))/bin:$$PATH dvc repro
+
+test: install
+	PATH=$(abspath $(VENV))/bin:$$PATH $(PY) -m pytest -q
+
+ui: install
+	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(abspath mlflow.db) --host 127.0.0.1 --port 5000
+
+# Re-resolve the pinned set from pyproject's direct dependencies (then review the diff).
+lock:
+	$(PY) -m pip install -q --dry-run --ignore-installed --report /tmp/lapla-lock.json ".[test]"
+	$(PY) -c "import json; r = json.load(open('/tmp/lapla-lock.json')); \
+	  print('\n'.join(sorted(f\"{i['metadata']['name']}=={i['metadata']['version']}\" for i in r['install'] if i['metadata']['name'] != 'lapla')))" > requirements.lock.new
+	@echo "wrote requirements.lock.new"
+
+clean-venv:
+	rm -rf $(VENV)

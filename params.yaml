@@ -1,0 +1,48 @@
+# The one source of settings. This default is the embedded tiny profile: it runs on a laptop CPU.
+# Scale-up profiles: configs/profiles/*.yaml (see README).
+base:
+  seed: 0
+  device: cpu                      # cpu | cuda | npu | auto
+  tracking_uri: sqlite:///mlflow.db  # MLFLOW_TRACKING_URI overrides (a team server)
+  experiment: lapla
+  data_dir: data
+  reports_dir: reports
+
+extract:
+  source: metadrive                # metadrive (embedded simulator) | nuscenes
+  output: data/extract
+  layout:
+    history_frames: 1              # camera frames before the current one (H)
+    history_steps: 4               # past ego poses (P), 2 s at 2 Hz
+    future_steps: 6                # future waypoints (F), 3 s at 2 Hz as nuScenes
+    dt: 0.5
+    image_width: 128
+    image_height: 128
+  cameras:                         # pinhole cameras in the ego frame (x forward, y left, z up)
+    - {name: CAM_FRONT, fov_deg: 70, x: 1.5, y: 0.0, z: 1.5, yaw_deg: 0, pitch_deg: 5}
+    - {name: CAM_FRONT_LEFT, fov_deg: 70, x: 1.3, y: 0.5, z: 1.5, yaw_deg: 55, pitch_deg: 5}
+    - {name: CAM_FRONT_RIGHT, fov_deg: 70, x: 1.3, y: -0.5, z: 1.5, yaw_deg: -55, pitch_deg: 5}
+    - {name: CAM_BACK, fov_deg: 110, x: -1.0, y: 0.0, z: 1.5, yaw_deg: 180, pitch_deg: 5}
+  metadrive:
+    train_maps: 12
+    val_maps: 3
+    start_seed: 1000
+    episode_seconds: 30
+    map_blocks: 4
+    traffic_density: 0.15
+    lane_line_width: 0.15
+  nuscenes:
+    dataroot: null                 # a local nuScenes root; set with source: nuscenes
+    version: v1.0-trainval
+    vqa_json: null                 # optional DriveLM-format QA JSON
+  bicycle:
+    trajectories: 4000
+    steps: 40
+    wheelbase: 2.8
+    max_speed: 20.0
+    max_accel: 3.0
+    max_steer_deg: 30.0
+    val_share: 0.1
+  shard_frames: 256
+  max_rejected_share: 0.05
+  grid_views: 4
