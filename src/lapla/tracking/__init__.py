@@ -95,4 +95,6 @@ def stage_run(stage: str, base, params: Mapping, reports_dir: str | Path | None 
         yield run
     out = Path(reports_dir or base.reports_dir) / stage / "mlflow_run.json"
     with atomic_file(out) as f:
-        json.dump({"run_id": run.info.run_id, "experiment_id": experiment_id, "tracking_uri": uri}, f, indent=2)
+        # the URI as configured (relative for the local store), not this machine's absolute path
+        configured = os.environ.get("MLFLOW_TRACKING_URI") or base.tracking_uri
+        json.dump({"run_id": run.info.run_id, "experiment_id": experiment_id, "tracking_uri": configured}, f, indent=2)
