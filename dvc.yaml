@@ -7,6 +7,8 @@ stages:
       - pipeline/extract.py
       - src/lapla/data
       - src/lapla/io.py
+      - src/lapla/config/__init__.py
+      - src/lapla/config/extract.py
     params:
       - base.seed
       - extract

@@ -46,3 +46,35 @@ extract:
   shard_frames: 256
   max_rejected_share: 0.05
   grid_views: 4
+
+prior:                             # the residual VQ-VAE trajectory prior
+  corpus: data/extract/trajectories
+  output: models/prior
+  codebook_sizes: [64, 64, 128, 128]   # K_l of the L = 4 residual layers
+  history_window: 4                # omega: steps pooled into c_t (1 = no history)
+  hidden_dim: 64
+  latent_dim: 8                    # d_z, the frozen decoder's input size
+  commitment_weight: 0.25          # beta
+  ema_decay: 0.95
+  kmeans_init: true
+  dead_code_threshold: 0.05        # revive codes used less than this share of the mean
+  train:
+    steps: 3000
+    batch_size: 256
+    lr: 0.003
+    weight_decay: 0.0
+    val_every: 500
+    val_windows: 8192
+    threads: 0
+
+quantizers:                        # the paper's quantization table, regenerated
+  steps: 800
+  flat_sizes: [96, 192, 384]       # K-Disk and flat VQ
+  residual_sizes: [[16, 16, 32, 32], [32, 32, 64, 64], [64, 64, 128, 128]]
+  kdisk_samples: 20000
+  spiral_steps: 40
+
+freeze:
+  output: models/prior_frozen
+  registered_model: lapla-prior
+  alias: candidate

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from lapla.config import BaseParams, ExtractParams
+from lapla.config import BaseParams
+from lapla.config.extract import Params as ExtractParams
 from lapla.data.camera_rig import CameraSpec
 from lapla.data.images import decode_image
 from lapla.data.schema import Frame, Layout
@@ -112,7 +113,7 @@ def run(params: ExtractParams, base: BaseParams) -> dict:
         for frame in tqdm(source_frames(params, base, layout, counts, trajectories), desc="frames", unit="frame"):
             reason = reject_reason(frame, layout, last_timestamp)
             if reason:
-                counts[f"rejected/{reason}"] += 1
+                counts[reason] += 1
                 continue
             last_timestamp[frame.scene_id] = frame.timestamp_us
             writers[frame.split].write(frame)
@@ -122,7 +123,7 @@ def run(params: ExtractParams, base: BaseParams) -> dict:
             w.flush()
         elapsed = time.perf_counter() - start
         kept = sum(w.frames for w in writers.values())
-        rejected = sum(v for k, v in counts.items() if k.startswith("rejected/"))
+        rejected = sum(counts[r] for r in REJECT_REASONS)  # the sources count theirs under the same names
         share = rejected / max(kept + rejected, 1)
         if kept == 0:
             raise ExtractError(f"the {params.source} source produced no usable frame")
@@ -147,15 +148,15 @@ def run(params: ExtractParams, base: BaseParams) -> dict:
             "frames/val": writers["val"].frames,
             "frames/total": kept,
             "rejected/total": rejected,
-            "rejected/share": share,
-            **{f"rejected/{r}": counts.get(f"rejected/{r}", 0) for r in REJECT_REASONS},
-            **{k: v for k, v in counts.items() if not k.startswith("rejected/")},
+            "rejected/share": round(share, 6),
+            **{f"rejected/{r}": counts[r] for r in REJECT_REASONS},
+            **{k: v for k, v in sorted(counts.items()) if k not in REJECT_REASONS},
             "trajectories/source": source_rows,
             "trajectories/bicycle": bicycle_rows,
-            "frames_per_second": kept / elapsed,
-            "extract_seconds": elapsed,
         }
+        # the manifest holds only what the data determines, so equal inputs give an equal DVC out
         manifest = write_manifest(out, {"layout": layout.to_json(), "report": report})
+        report.update({"frames_per_second": kept / elapsed, "extract_seconds": elapsed})
     report["dataset_bytes"] = sum(p.stat().st_size for p in Path(params.output).rglob("*.parquet"))
     report["dataset_digest"] = manifest["dataset_digest"]
     report["samples"] = samples

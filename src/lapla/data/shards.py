@@ -88,8 +88,8 @@ def read_layout(path: str | Path) -> Layout:
             raise FileNotFoundError(f"{path} holds no frame shards (expected frames/<split>/shard-*.parquet)")
         path = shards[0]
     meta = pq.read_schema(path).metadata or {}
-    if b"lapla" not in meta:
-        raise ValueError(f"{path} is not a lapla frame shard: its Parquet metadata has no 'lapla' key")
+    if b"lapla" not in meta or b'"cameras"' not in meta[b"lapla"]:
+        raise ValueError(f"{path} is not a lapla frame shard: its Parquet metadata has no frame layout under 'lapla'")
     return Layout.from_json(meta[b"lapla"])
 
 

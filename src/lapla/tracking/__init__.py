@@ -78,23 +78,24 @@ def git_tags() -> dict[str, str]:
 
 
 @contextlib.contextmanager
-def stage_run(stage: str, base, params: Mapping, reports_dir: str | Path | None = None) -> Iterator[mlflow.ActiveRun]:
+def stage_run(stage: str, base, params: Mapping, record_dir: str | Path | None = None,
+              run_name: str | None = None) -> Iterator[mlflow.ActiveRun]:
     """Open the MLflow run of one stage, log its params flat, and record the run in
-    ``reports/<stage>/mlflow_run.json`` when the stage succeeds."""
+    ``<record_dir>/mlflow_run.json`` (default ``reports/<stage>``) when the stage succeeds."""
+    configured = os.environ.get("MLFLOW_TRACKING_URI") or base.tracking_uri  # before set_tracking_uri exports it
     uri = tracking_uri(base.tracking_uri)
     experiment_id = ensure_experiment(base.experiment, uri)
     tags = {"lapla.stage": stage, **git_tags()}
     for var in ("DVC_EXP_NAME", "DVC_EXP_BASELINE_REV"):
         if os.environ.get(var):
             tags[f"dvc.{var.lower()}"] = os.environ[var]
-    with mlflow.start_run(experiment_id=experiment_id, run_name=stage, tags=tags) as run:
+    with mlflow.start_run(experiment_id=experiment_id, run_name=run_name or stage, tags=tags) as run:
         flat = flatten(params)
         items = list(flat.items())
         for i in range(0, len(items), 100):  # the REST API takes at most 100 params a call
             mlflow.log_params(dict(items[i : i + 100]))
         yield run
-    out = Path(reports_dir or base.reports_dir) / stage / "mlflow_run.json"
+    out = Path(record_dir or Path(base.reports_dir) / stage) / "mlflow_run.json"
     with atomic_file(out) as f:
         # the URI as configured (relative for the local store), not this machine's absolute path
-        configured = os.environ.get("MLFLOW_TRACKING_URI") or base.tracking_uri
         json.dump({"run_id": run.info.run_id, "experiment_id": experiment_id, "tracking_uri": configured}, f, indent=2)

@@ -45,8 +45,11 @@ def _smooth(noise: np.ndarray, width: int) -> np.ndarray:
     return np.convolve(noise, kernel, mode="same")
 
 
-def profile(kind: str, n: int, rng: np.random.Generator, max_steer: float, max_accel: float):
-    """Steering (rad) and acceleration (m/s^2) sequences of length n for one manoeuvre kind."""
+def profile(kind: str, n: int, rng: np.random.Generator, max_steer: float, max_accel: float,
+            speed0: float = 0.0, dt: float = 0.5):
+    """Steering (rad) and acceleration (m/s^2) sequences of length n for one manoeuvre kind
+    starting at ``speed0`` m/s, one value per ``dt`` seconds."""
+    duration = n * dt
     t = np.linspace(0.0, 1.0, n)
     accel = rng.uniform(-0.3, 0.3) * max_accel * np.ones(n)
     side = rng.choice([-1.0, 1.0])
@@ -63,8 +66,13 @@ def profile(kind: str, n: int, rng: np.random.Generator, max_steer: float, max_a
             - np.exp(-0.5 * ((t - centre - width) / (width / 2)) ** 2)
         )
     elif kind == "stop":
-        start = rng.uniform(0.0, 0.6)
-        accel = np.where(t >= start, -rng.uniform(0.3, 1.0) * max_accel, 0.0)
+        # brake hard enough to stand still with time to spare, then stay stopped
+        start = rng.uniform(0.0, 0.5)
+        decel = max(rng.uniform(0.3, 1.0) * max_accel, speed0 / (0.8 * (1.0 - start) * duration))
+        if decel > max_accel:  # too fast to stop in time at max braking: start braking earlier
+            decel = max_accel
+            start = max(0.0, 1.0 - speed0 / (0.8 * max_accel * duration))
+        accel = np.where(t >= start, -decel, 0.0)
         steer = _smooth(rng.normal(0, 0.005, n), 5)
     elif kind == "spiral":
         steer = side * np.linspace(rng.uniform(0.0, 0.1), rng.uniform(0.3, 1.0), n) * max_steer
@@ -85,7 +93,7 @@ def iter_trajectories(count: int, steps: int, dt: float, seed: int, wheelbase: f
     for i in range(count):
         kind = KINDS[i % len(KINDS)]
         speed0 = rng.uniform(0.0, max_speed) if kind != "stop" else rng.uniform(3.0, max_speed)
-        steer, accel = profile(kind, steps - 1, rng, max_steer, max_accel)
+        steer, accel = profile(kind, steps - 1, rng, max_steer, max_accel, speed0, dt)
         poses = rollout(speed0, steer, accel, dt, wheelbase, max_speed)
         yield {
             "trajectory_id": f"bicycle/{i:07d}",

@@ -1,0 +1,56 @@
+"""DVC stage `quantization_report`: gather the quantizer matrix into the paper's table.
+
+Reads reports/quantizers/*/result.json; writes reports/prior/quantization.{md,json} and
+reports/prior/spiral.png, and logs them to MLflow.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from lapla.config import ParamsError, load_section
+
+
+def main() -> int:
+    try:
+        base = load_section("base")
+    except ParamsError as e:
+        print(f"quantization_report: {e}", file=sys.stderr)
+        return 2
+
+    import mlflow
+
+    from lapla.io import atomic_file
+    from lapla.prior import report
+    from lapla.tracking import stage_run
+
+    files = sorted((Path(base.reports_dir) / "quantizers").glob("*/result.json"))
+    if not files:
+        print("quantization_report: no reports/quantizers/*/result.json; run the quantizers stage first", file=sys.stderr)
+        return 1
+    results = [json.loads(p.read_text()) for p in files]
+    out = Path(base.reports_dir) / "prior"
+    with stage_run("quantization_report", base, {"base": base.model_dump()}):
+        rows = report.table_rows(results)
+        ordering = report.ordering_holds(rows)
+        note = ("Measured on the held-out windows of this pipeline's corpus (embedded simulator + bicycle "
+                "rollouts, or nuScenes when configured), every learned variant with the same training budget. "
+                f"Paper ordering Res-VQ+hist < Res-VQ < VQ < K-Disk (ADE) holds per size: {ordering}.")
+        with atomic_file(out / "quantization.md") as f:
+            f.write(report.markdown(rows, note))
+        with atomic_file(out / "quantization.json") as f:
+            json.dump({"rows": rows, "ordering_holds": ordering}, f, indent=2)
+        report.spiral_figure(results, str(out / "spiral.png"))
+        for r in rows:
+            mlflow.log_metrics({f"quantization/{r['key']}/ade": r["ade"], f"quantization/{r['key']}/fde": r["fde"],
+                                f"quantization/{r['key']}/usage": r["usage"]})
+        for name in ("quantization.md", "quantization.json", "spiral.png"):
+            mlflow.log_artifact(str(out / name))
+    print((out / "quantization.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,124 @@
+"""Saving the prior, the frozen artifact, and the only loader later stages use.
+
+A prior directory holds ``model.safetensors`` (weights) and ``config.json`` (the typed
+:class:`PriorConfig`). The *frozen* artifact adds ``manifest.json``: the sha256 of both files and
+of the artifact as a whole (``artifact_sha256``, over the two file hashes). :func:`load_frozen`
+checks every hash before it builds the module, so a tampered or half-copied artifact is refused
+with an error naming the file, and returns the module in eval mode with ``requires_grad=False``
+on every parameter.
+
+``PATH_OR_MODELS_URI`` may be a local directory or an MLflow URI (``models:/lapla-prior@champion``,
+``models:/lapla-prior/3``, ``runs:/<id>/prior``), which is downloaded first.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from lapla.data.shards import file_sha256
+from lapla.io import atomic_directory
+from lapla.prior.rvq_vae import PriorConfig, ResidualVQVAE
+
+WEIGHTS, CONFIG, MANIFEST = "model.safetensors", "config.json", "manifest.json"
+
+
+class PriorArtifactError(ValueError):
+    """A prior artifact is missing files or does not match its manifest."""
+
+
+def save_prior(model: ResidualVQVAE, directory: str | Path) -> None:
+    """Write weights and config into ``directory`` (replaced atomically)."""
+    with atomic_directory(directory) as tmp:
+        state = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
+        save_file(state, str(tmp / WEIGHTS))
+        (tmp / CONFIG).write_text(json.dumps(model.config.to_dict(), indent=2, sort_keys=True))
+
+
+def _build(directory: Path) -> ResidualVQVAE:
+    for name in (WEIGHTS, CONFIG):
+        if not (directory / name).is_file():
+            raise PriorArtifactError(f"{directory}: missing {name}")
+    config = PriorConfig.from_dict(json.loads((directory / CONFIG).read_text()))
+    model = ResidualVQVAE(config)
+    state = load_file(str(directory / WEIGHTS))
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise PriorArtifactError(f"{directory / WEIGHTS}: weights do not fit the config "
+                                 f"(missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]})")
+    return model
+
+
+def load_prior(directory: str | Path) -> ResidualVQVAE:
+    """A trainable prior from a saved directory (no manifest needed)."""
+    return _build(Path(directory))
+
+
+def export_frozen(source: str | Path, target: str | Path) -> dict:
+    """Copy a saved prior into a frozen artifact with its sha256 manifest; returns the manifest."""
+    source = Path(source)
+    model = _build(source)  # refuse to freeze something that does not load
+    with atomic_directory(target) as tmp:
+        for name in (WEIGHTS, CONFIG):
+            (tmp / name).write_bytes((source / name).read_bytes())
+        files = {name: file_sha256(tmp / name) for name in (WEIGHTS, CONFIG)}
+        manifest = {
+            "files": files,
+            "artifact_sha256": hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest(),
+            "config": model.config.to_dict(),
+            "parameters": sum(p.numel() for p in model.parameters()),
+        }
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
+    return manifest
+
+
+def resolve(path_or_uri: str | Path) -> Path:
+    """A local directory for a path or an MLflow ``models:/`` / ``runs:/`` URI."""
+    text = str(path_or_uri)
+    if text.startswith(("models:/", "runs:/", "mlflow-artifacts:/")):
+        import mlflow
+
+        return Path(mlflow.artifacts.download_artifacts(artifact_uri=text))
+    path = Path(text)
+    if not path.is_dir():
+        raise PriorArtifactError(f"{text}: not a directory and not an MLflow models:/ or runs:/ URI")
+    return path
+
+
+def load_frozen(path_or_uri: str | Path) -> ResidualVQVAE:
+    """The frozen prior: hashes verified, eval mode, no parameter requires grad."""
+    directory = resolve(path_or_uri)
+    manifest_path = directory / MANIFEST
+    if not manifest_path.is_file():
+        raise PriorArtifactError(f"{directory}: no {MANIFEST}; only artifacts of the freeze stage can be loaded frozen")
+    manifest = json.loads(manifest_path.read_text())
+    for name, expected in manifest["files"].items():
+        if not (directory / name).is_file():
+            raise PriorArtifactError(f"{directory}: missing {name}")
+        actual = file_sha256(directory / name)
+        if actual != expected:
+            raise PriorArtifactError(f"{directory / name}: sha256 {actual[:16]}... does not match the manifest's "
+                                     f"{expected[:16]}...; the artifact was modified or is incomplete")
+    model = _build(directory)
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    model.artifact_sha256 = manifest["artifact_sha256"]
+    return model
+
+
+@torch.no_grad()
+def reconstruct_trajectories(model: ResidualVQVAE, poses: torch.Tensor) -> torch.Tensor:
+    """(N, L, 3) ego-frame poses at the prior's dt -> (N, L, 3) reconstructed poses: encode ->
+    quantize -> decode -> cumulative sum of displacements from each first pose; the heading is
+    the decoded heading (the first pose is kept as given)."""
+    from lapla.prior.features import features_from_poses, waypoints_from_features
+
+    x_hat, _, _ = model.reconstruct(features_from_poses(poses))
+    xy = waypoints_from_features(x_hat, start=poses[:, 0])
+    rest = torch.cat([xy, x_hat[..., 2:3]], dim=-1)
+    return torch.cat([poses[:, :1], rest], dim=1)

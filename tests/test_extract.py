@@ -1,0 +1,270 @@
+"""The extract stage's logic: frame checks, reject accounting, the atomic output, and real runs of
+both sources (MetaDrive on the shrunk params, nuScenes on the tiny fixture dataset)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from conftest import FrameFactory, sections, tiny_params
+from nuscenes_fixture import write_nuscenes_fixture
+
+from lapla.data import extract
+from lapla.data.extract import REJECT_REASONS, ExtractError, make_layout, reject_reason
+from lapla.data.images import decode_image
+from lapla.data.schema import GRID_SIZE, TRAJECTORY_SCHEMA
+from lapla.data.shards import iter_frames, read_layout, shard_paths
+from lapla.data.sources.nuscenes import NUSCENES_CAMERAS
+
+
+def snapshot(root):
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+# ------------------------------------------------------------------ (a) reject_reason
+
+@pytest.fixture
+def good(frame_factory):
+    frame = frame_factory(scene="s0", step=4)
+    frame.history_valid[:] = True
+    frame.future_valid[:] = True
+    assert reject_reason(frame, frame_factory.layout, {}) is None
+    return frame
+
+
+def test_reject_non_finite_pose(good, frame_factory):
+    lay = frame_factory.layout
+    good.ego_future[2, 0] = np.nan
+    assert reject_reason(good, lay, {}) == "non_finite_pose"
+    good.future_valid[2] = False  # an invalid slot may hold anything
+    assert reject_reason(good, lay, {}) is None
+    good.ego_history[1, 2] = np.inf
+    assert reject_reason(good, lay, {}) == "non_finite_pose"
+    good.ego_history[1, 2] = 0
+    good.speed = float("nan")
+    assert reject_reason(good, lay, {}) == "non_finite_pose"
+
+
+def test_reject_missing_image(good, frame_factory):
+    lay = frame_factory.layout
+    images = list(good.images)
+    good.images = images[:-1]
+    assert reject_reason(good, lay, {}) == "missing_image"
+    good.images = images[:-1] + [b""]
+    assert reject_reason(good, lay, {}) == "missing_image"
+
+
+def test_reject_corrupt_image(good, frame_factory):
+    good.images = list(good.images)
+    good.images[1] = b"\x89PNG\r\n\x1a\n but then garbage"
+    assert reject_reason(good, frame_factory.layout, {}) == "undecodable_image"
+
+
+def test_reject_non_monotonic_timestamp(good, frame_factory):
+    lay = frame_factory.layout
+    ts = good.timestamp_us
+    assert reject_reason(good, lay, {"s0": ts}) == "non_monotonic_timestamp"  # equal is not after
+    assert reject_reason(good, lay, {"s0": ts + 1}) == "non_monotonic_timestamp"
+    assert reject_reason(good, lay, {"s0": ts - 1}) is None
+    assert reject_reason(good, lay, {"other": ts + 10}) is None  # other scenes do not matter
+
+
+# ------------------------------------------------------------------ (b), (c) extract.run with a fake source
+
+def fake_source(bad: bool = True, good_per_scene: int = 10):
+    """A source_frames stand-in: 2 train scenes + 1 val scene of good frames; with ``bad``, one frame
+    of each reject reason (4 in all) interleaved."""
+
+    def source_frames(params, base, layout, counts, trajectories):
+        factory = FrameFactory(layout)
+        trajectories.append({"trajectory_id": "fake/0", "source": "metadrive", "split": "train", "kind": "driving",
+                             "dt": 0.5, "poses": [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]})
+        counts["episodes"] += 3
+        for scene, split in (("a", "train"), ("b", "train"), ("c", "val")):
+            for step in range(good_per_scene):
+                frame = factory(scene=scene, step=step, split=split)
+                yield frame
+                if not bad or scene != "a":
+                    continue
+                if step == 2:  # NaN pose, with a far-future timestamp that must not count as "last"
+                    nan = factory(scene=scene, step=1000, split=split)
+                    nan.future_valid[:] = True
+                    nan.ego_future[0, 1] = np.nan
+                    yield nan
+                elif step == 4:
+                    yield factory(scene=scene, step=step, split=split, sample_id="dup-time")  # same time as step 4
+                elif step == 6:
+                    yield factory(scene=scene, step=step, split=split, timestamp_us=frame.timestamp_us + 1,
+                                  images=[b""] * len(frame.images), sample_id="no-images")
+                elif step == 8:
+                    corrupt = factory(scene=scene, step=step, split=split, timestamp_us=frame.timestamp_us + 1,
+                                      sample_id="corrupt")
+                    corrupt.images = list(corrupt.images)
+                    corrupt.images[-1] = b"not an image"
+                    yield corrupt
+
+    return source_frames
+
+
+def fake_params(tmp_path, **overrides):
+    params = tiny_params(output=str(tmp_path / "data" / "extract"), **overrides)
+    params["extract"]["bicycle"]["trajectories"] = 12
+    return sections(params)
+
+
+def test_run_counts_rejects_and_keeps_good_frames(tmp_path, monkeypatch):
+    monkeypatch.setattr(extract, "source_frames", fake_source(bad=True))
+    base, params = fake_params(tmp_path, max_rejected_share=0.2, grid_views=2)
+    report = extract.run(params, base)
+    assert {f"rejected/{r}": report[f"rejected/{r}"] for r in REJECT_REASONS} == {
+        "rejected/non_finite_pose": 1, "rejected/missing_image": 1,
+        "rejected/undecodable_image": 1, "rejected/non_monotonic_timestamp": 1,
+    }
+    assert report["rejected/total"] == 4
+    assert report["rejected/share"] == pytest.approx(4 / 34)
+    assert (report["frames/train"], report["frames/val"], report["frames/total"]) == (20, 10, 30)
+    assert report["episodes"] == 3  # the source's own counts are reported too
+    assert (report["trajectories/source"], report["trajectories/bicycle"]) == (1, 12)
+    assert len(report["samples"]) <= 2 and report["dataset_bytes"] > 0
+    out = tmp_path / "data" / "extract"
+    kept = list(iter_frames(out))
+    ids = [f.sample_id for f in kept]
+    assert len(ids) == 30 and not {"dup-time", "no-images", "corrupt"} & set(ids)
+    assert all(f.timestamp_us < 1000 * 500_000 for f in kept)
+    assert sorted({f.split for f in iter_frames(out, "val")}) == ["val"]
+    layout = read_layout(out)
+    assert layout == make_layout(params) and layout.cameras == tuple(c.name for c in params.cameras)
+    manifest = (out / "manifest.json").read_text()
+    assert report["dataset_digest"] in manifest
+    assert pq.read_table(out / "trajectories" / "metadrive.parquet").num_rows == 1
+
+
+def test_run_fails_above_max_rejected_share_and_keeps_old_output(tmp_path, monkeypatch):
+    out = tmp_path / "data" / "extract"
+    monkeypatch.setattr(extract, "source_frames", fake_source(bad=False))
+    base, params = fake_params(tmp_path, max_rejected_share=0.05)
+    good_report = extract.run(params, base)
+    before = snapshot(out)
+    assert good_report["rejected/total"] == 0 and "manifest.json" in before
+
+    monkeypatch.setattr(extract, "source_frames", fake_source(bad=True))  # 4 / 34 = 11.8 % > 5 %
+    with pytest.raises(ExtractError, match=r"4 of 34 frames rejected .* > extract.max_rejected_share = 0.05"):
+        extract.run(params, base)
+    assert snapshot(out) == before
+    assert sorted(p.name for p in (tmp_path / "data").iterdir()) == ["extract"]  # no temp dirs left
+
+
+def test_run_output_is_byte_reproducible(tmp_path, monkeypatch):
+    monkeypatch.setattr(extract, "source_frames", fake_source(bad=False))
+    snapshots = []
+    for i in range(2):
+        base, params = fake_params(tmp_path / f"run{i}")
+        extract.run(params, base)
+        snapshots.append(snapshot(tmp_path / f"run{i}" / "data" / "extract"))
+    assert {k for k in snapshots[0] if k != "manifest.json"} == {k for k in snapshots[1] if k != "manifest.json"}
+    assert all(snapshots[0][k] == snapshots[1][k] for k in snapshots[0] if k != "manifest.json")  # the data is
+    assert snapshots[0]["manifest.json"] == snapshots[1]["manifest.json"]
+
+
+def test_run_fails_without_any_frame(tmp_path, monkeypatch):
+    monkeypatch.setattr(extract, "source_frames", lambda *a: iter(()))
+    base, params = fake_params(tmp_path)
+    with pytest.raises(ExtractError, match="produced no usable frame"):
+        extract.run(params, base)
+    assert list((tmp_path / "data").iterdir()) == []
+
+
+# ------------------------------------------------------------------ (d) real MetaDrive run
+
+@pytest.fixture(scope="module")
+def metadrive_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("metadrive")
+    base, params = sections(tiny_params(output=str(root / "extract")))
+    report = extract.run(params, base)
+    return root / "extract", params, report
+
+
+@pytest.mark.slow
+def test_metadrive_extract(metadrive_run):
+    out, params, report = metadrive_run
+    layout = read_layout(out)
+    assert layout.cameras == tuple(c.name for c in params.cameras)
+    assert {p.parent.name for p in shard_paths(out)} == {"train", "val"}
+    frames = list(iter_frames(out))
+    assert report["frames/total"] == len(frames) > 0 and report["rejected/total"] == 0
+    assert report["frames/train"] > 0 and report["frames/val"] > 0
+    p, f, g = layout.history_steps + 1, layout.future_steps, layout.grid_size
+    for frame in frames:
+        assert frame.ego_history.shape == (p, 3) and frame.ego_future.shape == (f, 3)
+        assert frame.occupancy.shape == (f, 2, g, g) and frame.drivable.shape == (g, g)
+        assert len(frame.images) == (layout.history_frames + 1) * len(layout.cameras)
+        assert len(frame.agents) == f + 1
+        np.testing.assert_allclose(frame.ego_history[-1], 0, atol=1e-5)
+        assert frame.drivable_valid and frame.drivable[g // 2 - 1 : g // 2 + 1, g // 2 - 1 : g // 2 + 1].all()
+        assert frame.vqa and all(q and a for q, a in frame.vqa)
+        assert np.isfinite(frame.ego_future).all() and frame.speed >= 0
+    assert any(frame.occupancy[:, 0].any() for frame in frames)  # traffic shows up somewhere
+    assert not any(frame.occupancy[:, 1].any() for frame in frames)  # MetaDrive traffic has no pedestrians
+    for img in frames[0].images:
+        assert decode_image(img).shape == (layout.image_height, layout.image_width, 3)
+    train = {fr.scene_id for fr in frames if fr.split == "train"}
+    val = {fr.scene_id for fr in frames if fr.split == "val"}
+    assert train and val and not train & val
+    for name, source in (("metadrive", "metadrive"), ("bicycle", "bicycle")):
+        table = pq.read_table(out / "trajectories" / f"{name}.parquet")
+        assert table.schema.equals(TRAJECTORY_SCHEMA)
+        assert table.num_rows > 0 and set(table.column("source").to_pylist()) == {source}
+    assert report["trajectories/bicycle"] == params.bicycle.trajectories == 50
+    assert 1 <= report["trajectories/source"] <= params.metadrive.train_maps + params.metadrive.val_maps
+
+
+# ------------------------------------------------------------------ (e) nuScenes through extract.run
+
+def nuscenes_params(tmp_path, dataroot, **overrides):
+    params = tiny_params(source="nuscenes", output=str(tmp_path / "out"), **overrides)
+    params["extract"]["nuscenes"].update(dataroot=str(dataroot), version="v1.0-mini")
+    params["extract"]["layout"].update(image_width=64, image_height=64)
+    return sections(params)
+
+
+def test_nuscenes_extract(tmp_path):
+    facts = write_nuscenes_fixture(tmp_path / "nuscenes", samples_per_scene=8)
+    base, params = nuscenes_params(tmp_path, facts["root"])
+    report = extract.run(params, base)
+    out = tmp_path / "out"
+    layout = read_layout(out)
+    assert layout.cameras == NUSCENES_CAMERAS and layout.rig == {"source": "nuscenes calibrated_sensor"}
+    assert (report["frames/train"], report["frames/val"]) == (8, 5)  # val drops each scene's first 3
+    frames = list(iter_frames(out))
+    assert {f.split for f in frames} == {"train", "val"} and {f.source for f in frames} == {"nuscenes"}
+    assert decode_image(frames[0].images[0]).shape == (64, 64, 3)
+    assert all(f.occupancy.shape[-1] == GRID_SIZE for f in frames)
+    assert pq.read_table(out / "trajectories" / "nuscenes.parquet").num_rows == 2
+    assert report["trajectories/bicycle"] == 50
+
+
+def test_nuscenes_extract_without_tables(tmp_path):
+    (tmp_path / "empty").mkdir()
+    base, params = nuscenes_params(tmp_path, tmp_path / "empty")
+    with pytest.raises(ExtractError, match="no 'v1.0-mini' tables"):
+        extract.run(params, base)
+    assert not (tmp_path / "out").exists()
+
+
+def test_nuscenes_source_rejects_count_towards_rejected_share(tmp_path):
+    facts = write_nuscenes_fixture(tmp_path / "nuscenes", samples_per_scene=8)
+    val = facts["scenes"][1]
+    val["images"][val["sample_tokens"][6]]["CAM_FRONT_LEFT"].write_bytes(b"these bytes are not a JPEG")
+    base, params = nuscenes_params(tmp_path, facts["root"], max_rejected_share=0.5)
+    report = extract.run(params, base)
+    assert report["frames/total"] == 11
+    assert report["rejected/undecodable_image"] == 2  # val keyframes 6 and 7 (see test_nuscenes_source)
+    assert report["rejected/share"] == pytest.approx(2 / 13)
+
+
+def test_source_frames_signature():  # the contract the fakes above stand in for
+    import inspect
+
+    assert list(inspect.signature(extract.source_frames).parameters) == [
+        "params", "base", "layout", "counts", "trajectories"]
+
