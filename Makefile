@@ -9,7 +9,7 @@ DEBIAN_PACKAGES := libgl1 libglib2.0-0
 export OMP_NUM_THREADS ?= 1
 export MLFLOW_DISABLE_TELEMETRY := true
 
-.PHONY: install system-deps repro test ui lock clean-venv
+.PHONY: install system-deps repro test ui exp lock clean-venv
 
 install: system-deps $(STAMP)
 
@@ -33,6 +33,13 @@ repro: install
 
 test: install
 	PATH=$(abspath $(VENV))/bin:$$PATH $(PY) -m pytest -q
+
+# Run the pipeline as a DVC experiment with a scale-up profile's overrides (validated first).
+exp: install
+	@test -n "$(PROFILE)" || { echo "usage: make exp PROFILE=configs/profiles/NAME.yaml" >&2; exit 2; }
+	$(VENV)/bin/lapla params profile $(PROFILE) > .dvc/tmp/profile.args
+	xargs -a .dvc/tmp/profile.args -d '\n' printf -- '-S\n%s\n' | \
+	  PATH=$(abspath $(VENV))/bin:$$PATH xargs -d '\n' dvc exp run $(EXP_ARGS)
 
 ui: install
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(abspath mlflow.db) --host 127.0.0.1 --port 5000

@@ -22,3 +22,102 @@ stages:
     plots:
       - reports/extract/samples.png:
           cache: false
+
+  prior:
+    cmd: python pipeline/prior.py
+    deps:
+      - pipeline/prior.py
+      - src/lapla/prior
+      - src/lapla/data/bev.py
+      - src/lapla/config/__init__.py
+      - src/lapla/config/prior.py
+      - data/extract/trajectories
+    params:
+      - base.seed
+      - extract.layout
+      - prior
+    outs:
+      - models/prior
+    metrics:
+      - reports/prior/metrics.json:
+          cache: false
+      - reports/prior/mlflow_run.json:
+          cache: false
+    plots:
+      - reports/prior/curve.csv:
+          cache: false
+
+  quantizers:
+    matrix:
+      method: [kdisk, vq, resvq, resvq_hist]
+      size: [0, 1, 2]
+    cmd: python pipeline/quantizer.py ${item.method} ${item.size}
+    deps:
+      - pipeline/quantizer.py
+      - src/lapla/prior
+      - src/lapla/data/bev.py
+      - src/lapla/data/sources/bicycle.py
+      - src/lapla/config/__init__.py
+      - src/lapla/config/prior.py
+      - src/lapla/config/quantizers.py
+      - data/extract/trajectories
+    params:
+      - base.seed
+      - extract.layout
+      - prior
+      - quantizers
+    outs:
+      - reports/quantizers/${item.method}-${item.size}/result.json:
+          cache: false
+    metrics:
+      - reports/quantizers/${item.method}-${item.size}/mlflow_run.json:
+          cache: false
+
+  quantization_report:
+    cmd: python pipeline/quantization_report.py
+    deps:
+      - pipeline/quantization_report.py
+      - src/lapla/prior/report.py
+      - reports/quantizers
+    outs:
+      - reports/prior/quantization.md:
+          cache: false
+    metrics:
+      - reports/prior/quantization.json:
+          cache: false
+      - reports/quantization_report/mlflow_run.json:
+          cache: false
+    plots:
+      - reports/prior/spiral.png:
+          cache: false
+
+  freeze:
+    cmd: python pipeline/freeze.py
+    deps:
+      - pipeline/freeze.py
+      - src/lapla/prior/frozen.py
+      - src/lapla/prior/rvq_vae.py
+      - src/lapla/tracking/registry.py
+      - models/prior
+    params:
+      - prior.output
+      - freeze
+    outs:
+      - models/prior_frozen
+    metrics:
+      - reports/freeze/metrics.json:
+          cache: false
+      - reports/freeze/mlflow_run.json:
+          cache: false
+
+plots:
+  - prior held-out ADE/FDE (m):
+      x: step
+      y:
+        reports/prior/curve.csv: [val/ade, val/fde]
+  - prior codebook usage (%):
+      x: step
+      y:
+        reports/prior/curve.csv: [val/usage_l0, val/usage_l1, val/usage_l2, val/usage_l3]
+  - reports/extract/samples.png
+  - reports/prior/spiral.png

@@ -68,10 +68,10 @@ prior:                             # the residual VQ-VAE trajectory prior
     threads: 0
 
 quantizers:                        # the paper's quantization table, regenerated
-  steps: 800
+  steps: 500
   flat_sizes: [96, 192, 384]       # K-Disk and flat VQ
   residual_sizes: [[16, 16, 32, 32], [32, 32, 64, 64], [64, 64, 128, 128]]
-  kdisk_samples: 20000
+  kdisk_samples: 8000
   spiral_steps: 40
 
 freeze:

@@ -10,16 +10,11 @@ import json
 import sys
 from pathlib import Path
 
-from lapla.config import ParamsError, load_section
+from lapla.config import sections_or_exit
 
 
 def main() -> int:
-    try:
-        base = load_section("base")
-        params = load_section("extract")
-    except ParamsError as e:
-        print(f"extract: {e}", file=sys.stderr)
-        return 2
+    base, params = sections_or_exit("extract", "base", "extract")
 
     import mlflow
 

@@ -11,15 +11,11 @@ import json
 import sys
 from pathlib import Path
 
-from lapla.config import ParamsError, load_section
+from lapla.config import sections_or_exit
 
 
 def main() -> int:
-    try:
-        base, prior, params = load_section("base"), load_section("prior"), load_section("freeze")
-    except ParamsError as e:
-        print(f"freeze: {e}", file=sys.stderr)
-        return 2
+    base, prior, params = sections_or_exit("freeze", "base", "prior", "freeze")
 
     import mlflow
 

@@ -11,15 +11,11 @@ import json
 import sys
 from pathlib import Path
 
-from lapla.config import ParamsError, load_section
+from lapla.config import sections_or_exit
 
 
 def main() -> int:
-    try:
-        base, extract, params = load_section("base"), load_section("extract"), load_section("prior")
-    except ParamsError as e:
-        print(f"prior: {e}", file=sys.stderr)
-        return 2
+    base, extract, params = sections_or_exit("prior", "base", "extract", "prior")
 
     import mlflow
     from lightning.pytorch.loggers import MLFlowLogger

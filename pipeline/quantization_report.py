@@ -10,15 +10,11 @@ import json
 import sys
 from pathlib import Path
 
-from lapla.config import ParamsError, load_section
+from lapla.config import sections_or_exit
 
 
 def main() -> int:
-    try:
-        base = load_section("base")
-    except ParamsError as e:
-        print(f"quantization_report: {e}", file=sys.stderr)
-        return 2
+    (base,) = sections_or_exit("quantization_report", "base")
 
     import mlflow
 

@@ -12,19 +12,16 @@ import json
 import sys
 from pathlib import Path
 
-from lapla.config import ParamsError, load_section
+from lapla.config import sections_or_exit
 
 METHODS = ("kdisk", "vq", "resvq", "resvq_hist")
 
 
 def main(argv: list[str]) -> int:
-    try:
-        if len(argv) != 2 or argv[0] not in METHODS or argv[1] not in ("0", "1", "2"):
-            raise ParamsError(f"usage: quantizer.py {{{'|'.join(METHODS)}}} {{0|1|2}}, got {argv}")
-        base, extract, prior, params = (load_section(s) for s in ("base", "extract", "prior", "quantizers"))
-    except ParamsError as e:
-        print(f"quantizer: {e}", file=sys.stderr)
+    if len(argv) != 2 or argv[0] not in METHODS or argv[1] not in ("0", "1", "2"):
+        print(f"quantizer: usage: quantizer.py {{{'|'.join(METHODS)}}} {{0|1|2}}, got {argv}", file=sys.stderr)
         return 2
+    base, extract, prior, params = sections_or_exit("quantizer", "base", "extract", "prior", "quantizers")
 
     import mlflow
     import torch

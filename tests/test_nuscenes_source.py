@@ -121,10 +121,10 @@ def test_agents_in_current_ego_frame(dataset, frames):
 
 
 def cell_centres(g=200, res=0.5):
-    """Ego x, y of every cell centre (bev.py: x = half - res (r + 0.5), y = half - res (c + 0.5))."""
+    """Ego x, y of every cell centre (bev.py: x = -half + res (r + 0.5), y = half - res (c + 0.5))."""
     half = g * res / 2
-    centre = half - res * (np.arange(g) + 0.5)
-    return centre[:, None], centre[None, :]
+    offsets = res * (np.arange(g) + 0.5)
+    return (-half + offsets)[:, None], (half - offsets)[None, :]
 
 
 def expected_cells(boxes):
@@ -143,12 +143,12 @@ def test_occupancy_cells(dataset, frames):
     for k in range(1, 7):  # future step k: the lead car at (15 + 5k, 0), the parked car at (30, 6)
         vehicles = frame.occupancy[k - 1, 0]
         np.testing.assert_array_equal(vehicles, expected_cells([(15 + 5 * k, 0, 3.8, 1.8), (px, py, 3.8, 1.8)]))
-    # the lead car at step 1 is centred at x=20, y=0: rows 56..63 and columns 98..101
+    # the lead car at step 1 is centred at x=20, y=0: rows 136..143 (the row grows forward) and columns 98..101
     rows, cols = np.nonzero(expected_cells([(20, 0, 3.8, 1.8)]))
-    assert (rows.min(), rows.max(), cols.min(), cols.max()) == (56, 63, 98, 101)
-    assert frame.occupancy[0, 0, 56:64, 98:102].all()
-    # the walker at step 1 is at (10, -4.25): row int((50 - 10) / 0.5) = 79, column int((50 + 4.25) / 0.5) = 108
-    assert frame.occupancy[0, 1, 79, 108]
+    assert (rows.min(), rows.max(), cols.min(), cols.max()) == (136, 143, 98, 101)
+    assert frame.occupancy[0, 0, 136:144, 98:102].all()
+    # the walker at step 1 is at (10, -4.25): row int((50 + 10) / 0.5) = 120, column int((50 + 4.25) / 0.5) = 108
+    assert frame.occupancy[0, 1, 120, 108]
     assert not (frame.occupancy[:, 1] & frame.occupancy[:, 0]).any()
 
 

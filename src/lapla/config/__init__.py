@@ -10,6 +10,7 @@ value, e.g. ``extract.metadrive.traffic_density = 1.5: Input should be less than
 from __future__ import annotations
 
 import importlib
+import sys
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -99,6 +100,16 @@ def validate_section(name: str, raw) -> Section:
             else:
                 lines.append(f"{key} = {err['input']!r}: {err['msg']}")
         raise ParamsError("invalid params:\n  " + "\n  ".join(lines)) from None
+
+
+def sections_or_exit(stage: str, *names: str, path: str | Path = PARAMS_FILE) -> tuple[Section, ...]:
+    """The validated sections a stage reads, or exit code 2 with the message on stderr, before
+    the stage computes or writes anything."""
+    try:
+        return tuple(load_section(name, path) for name in names)
+    except ParamsError as e:
+        print(f"{stage}: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def load_section(name: str, path: str | Path = PARAMS_FILE) -> Section:

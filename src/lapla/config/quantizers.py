@@ -15,9 +15,9 @@ class Params(Section):
     """The quantizer comparison (the paper's quantization table): every method at three sizes,
     trained with the same budget and scored on the same held-out windows."""
 
-    steps: PosInt = 800  # training steps of each learned variant
+    steps: PosInt = 500  # training steps of each learned variant
     flat_sizes: list[CodebookSize] = Field([96, 192, 384], min_length=3, max_length=3)
     residual_sizes: list[list[CodebookSize]] = Field(
         [[16, 16, 32, 32], [32, 32, 64, 64], [64, 64, 128, 128]], min_length=3, max_length=3)
-    kdisk_samples: int = Field(20000, ge=100, le=10_000_000)
+    kdisk_samples: int = Field(8000, ge=100, le=10_000_000)
     spiral_steps: int = Field(40, ge=12, le=1000)

@@ -2,11 +2,12 @@
 
 Canonical ego frame: x forward, y left, metres, heading counter-clockwise in radians.
 
-Grid (UniAD layout): ``grid[r, c]``, G x G cells of ``res`` metres over [-G*res/2, G*res/2).
-Rows follow the forward axis, top row furthest ahead; columns follow the rightward axis, left
-column furthest left. A cell is set when its centre lies inside a box or polygon. The centre of
-cell (r, c) is at ``x = half - res * (r + 0.5)``, ``y = half - res * (c + 0.5)`` (y left), where
-``half = G * res / 2``.
+Grid (the UniAD layout, as UniAD's occupancy labels and planning metric index it):
+``grid[r, c]``, G x G cells of ``res`` metres over [-G*res/2, G*res/2). The row index grows
+forward (row 0 is furthest behind), the column index grows rightward (column 0 is furthest left).
+A cell is set when its centre lies inside a box or polygon. The centre of cell (r, c) is at
+``x = -half + res * (r + 0.5)`` (forward) and ``y = half - res * (c + 0.5)`` (y left), where
+``half = G * res / 2``. Shown as a picture with forward up, the grid is flipped vertically.
 """
 
 from __future__ import annotations
@@ -51,15 +52,15 @@ def ego_to_grid(xy: np.ndarray, size: int = GRID_SIZE, res: float = GRID_RESOLUT
     half = size * res / 2
     xy = np.asarray(xy, np.float64)
     col = (half - xy[..., 1]) / res
-    row = (half - xy[..., 0]) / res
+    row = (half + xy[..., 0]) / res
     return np.stack([col, row], axis=-1)
 
 
 def cell_centres(size: int = GRID_SIZE, res: float = GRID_RESOLUTION) -> tuple[np.ndarray, np.ndarray]:
     """Ego-frame (x, y) of every cell centre, each (size,): x per row, y per column."""
     half = size * res / 2
-    centres = half - res * (np.arange(size) + 0.5)
-    return centres, centres
+    offsets = res * (np.arange(size) + 0.5)
+    return -half + offsets, half - offsets
 
 
 def rasterize_polygons(polygons, size: int = GRID_SIZE, res: float = GRID_RESOLUTION) -> np.ndarray:

@@ -31,6 +31,7 @@ from lapla.data.shards import FrameShardWriter, write_manifest, write_trajectori
 from lapla.io import atomic_directory
 from lapla.data.sources import bicycle
 
+SAMPLE_EVERY = 37  # every 37th kept frame goes into the report's grid, until it has grid_views
 REJECT_REASONS = ("non_finite_pose", "missing_image", "undecodable_image", "non_monotonic_timestamp")
 
 
@@ -117,8 +118,8 @@ def run(params: ExtractParams, base: BaseParams) -> dict:
                 continue
             last_timestamp[frame.scene_id] = frame.timestamp_us
             writers[frame.split].write(frame)
-            if len(samples) < params.grid_views and writers[frame.split].frames % 17 == 1:
-                samples.append(frame)
+            if len(samples) < params.grid_views and sum(w.frames for w in writers.values()) % SAMPLE_EVERY == 1:
+                samples.append(frame)  # spread over the run, for the report's picture
         for w in writers.values():
             w.flush()
         elapsed = time.perf_counter() - start

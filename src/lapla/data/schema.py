@@ -37,9 +37,9 @@ H = ``history_frames`` camera frames before the current one, C = number of camer
 ``history_steps``, F = ``future_steps``, all spaced ``dt`` seconds apart (0.5 s = 2 Hz by default,
 as nuScenes keyframes). G = 200 cells of 0.5 m covering [-50, 50) m.
 
-BEV grid layout (the UniAD layout, see :mod:`lapla.data.bev`): a top-down image with forward up.
-Row ``r`` covers forward distance ``x`` in ``[50 - 0.5 (r+1), 50 - 0.5 r)``: row 0 is 50 m ahead.
-Column ``c`` covers the rightward distance ``-y`` in ``[-50 + 0.5 c, -50 + 0.5 (c+1))``.
+BEV grid layout (the UniAD layout, see :mod:`lapla.data.bev`): row ``r`` covers forward distance
+``x`` in ``[-50 + 0.5 r, -50 + 0.5 (r+1))`` (the row grows forward: row 0 is 50 m behind);
+column ``c`` covers the rightward distance ``-y`` in ``[-50 + 0.5 c, -50 + 0.5 (c+1))``.
 
 Shard files carry the dataset-level facts (schema version, camera rig, H, P, F, dt, G) in the
 Parquet key-value metadata under ``lapla``, as JSON.

@@ -1,0 +1,168 @@
+"""The ``lapla`` command line.
+
+    lapla params check [--params params.yaml]
+    lapla params profile configs/profiles/NAME.yaml   (overrides for `dvc exp run -S`)
+    lapla prior reconstruct --prior PATH_OR_MODELS_URI --input traj.npy --output recon.npy
+
+``prior reconstruct`` reads ``[N, L, 3]`` poses (x, y, heading; metres, radians) in an ego frame,
+sampled every ``dt`` seconds of the prior (0.5 s by default: see the artifact's config.json), and
+writes the same shape reconstructed by encode -> quantize -> decode -> cumulative sum from each
+sequence's first pose. A ``models:/`` URI is resolved against ``MLFLOW_TRACKING_URI``, else
+``base.tracking_uri`` of params.yaml.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _params_check(args) -> int:
+    from lapla.config import ParamsError, read_params, validate_section
+
+    try:
+        data = read_params(args.params)
+        for name, raw in data.items():
+            validate_section(name, raw)
+            print(f"{name}: ok")
+    except ParamsError as e:
+        print(f"lapla: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def profile_overrides(profile: dict, prefix: str = "") -> list[str]:
+    """A nested profile -> ["key.path=value", ...] for ``dvc exp run -S`` (YAML flow values)."""
+    import yaml
+
+    out = []
+    for key, value in profile.items():
+        if isinstance(value, dict):
+            out.extend(profile_overrides(value, f"{prefix}{key}."))
+        else:
+            out.append(f"{prefix}{key}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix(chr(10) + '...')}")
+    return out
+
+
+def _params_profile(args) -> int:
+    """Validate params.yaml with the profile applied, then print one override per line."""
+    import copy
+
+    import yaml
+
+    from lapla.config import ParamsError, read_params, validate_section
+
+    try:
+        profile = read_params(args.profile)
+        merged = copy.deepcopy(read_params(args.params))
+        for item in profile_overrides(profile):
+            key, value = item.split("=", 1)
+            *parents, leaf = key.split(".")
+            node = merged
+            for p in parents:
+                node = node.setdefault(p, {})
+            node[leaf] = yaml.safe_load(value)
+        for name, raw in merged.items():
+            validate_section(name, raw)
+    except ParamsError as e:
+        print(f"lapla: {args.profile}: {e}", file=sys.stderr)
+        return 2
+    print("\n".join(profile_overrides(profile)))
+    return 0
+
+
+def load_poses(path: str):
+    """A validated [N, L, 3] float32 array of poses; raises ValueError naming the problem."""
+    import numpy as np
+
+    try:
+        poses = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: cannot read a .npy array ({e})") from None
+    if poses.ndim != 3 or poses.shape[-1] != 3:
+        raise ValueError(f"{path}: expected shape [N, L, 3] (x, y, heading), got {list(poses.shape)}")
+    if poses.shape[0] == 0:
+        raise ValueError(f"{path}: no sequences (N = 0)")
+    if poses.shape[1] < 2:
+        raise ValueError(f"{path}: sequences of {poses.shape[1]} pose(s) are too short; at least 2 are needed")
+    if not np.issubdtype(poses.dtype, np.number):
+        raise ValueError(f"{path}: dtype {poses.dtype} is not numeric")
+    bad = ~np.isfinite(poses)
+    if bad.any():
+        n, t, c = np.argwhere(bad)[0]
+        raise ValueError(f"{path}: {int(bad.sum())} non-finite values (NaN/inf), first at [{n}, {t}, {c}]")
+    return poses.astype(np.float32)
+
+
+def _prior_reconstruct(args) -> int:
+    import numpy as np
+    import torch
+
+    from lapla.io import atomic_file
+    from lapla.prior.frozen import PriorArtifactError, load_frozen, reconstruct_trajectories
+
+    try:
+        poses = load_poses(args.input)
+    except ValueError as e:
+        print(f"lapla: {e}", file=sys.stderr)
+        return 2
+    if str(args.prior).startswith(("models:/", "runs:/")):
+        _set_tracking(args.params)
+    try:
+        model = load_frozen(args.prior)
+    except PriorArtifactError as e:
+        print(f"lapla: {e}", file=sys.stderr)
+        return 1
+    recon = reconstruct_trajectories(model, torch.from_numpy(poses)).numpy()
+    with atomic_file(args.output, "wb") as f:
+        np.save(f, recon)
+    error = np.linalg.norm(recon[..., :2] - poses[..., :2], axis=-1)
+    print(f"reconstructed {poses.shape[0]} x {poses.shape[1]} poses (prior dt {model.config.dt} s): "
+          f"mean position error {error.mean():.4f} m, final {error[:, -1].mean():.4f} m -> {args.output}")
+    return 0
+
+
+def _set_tracking(params_path: str) -> None:
+    import os
+
+    import mlflow
+
+    from lapla.tracking import tracking_uri
+
+    configured = "sqlite:///mlflow.db"
+    if not os.environ.get("MLFLOW_TRACKING_URI") and Path(params_path).is_file():
+        from lapla.config import load_section
+
+        configured = load_section("base", params_path).tracking_uri
+    mlflow.set_tracking_uri(tracking_uri(configured))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="lapla", description="The LaPla pipeline's command line.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    params = sub.add_parser("params", help="params.yaml tools").add_subparsers(dest="action", required=True)
+    check = params.add_parser("check", help="validate every section of params.yaml")
+    check.add_argument("--params", default="params.yaml")
+    check.set_defaults(func=_params_check)
+
+    prof = params.add_parser("profile", help="print a profile's overrides (validated) for `dvc exp run -S`")
+    prof.add_argument("profile")
+    prof.add_argument("--params", default="params.yaml")
+    prof.set_defaults(func=_params_profile)
+
+    prior = sub.add_parser("prior", help="the trajectory prior").add_subparsers(dest="action", required=True)
+    rec = prior.add_parser("reconstruct", help="reconstruct trajectories through the frozen prior")
+    rec.add_argument("--prior", required=True, help="a frozen prior directory or an MLflow models:/ or runs:/ URI")
+    rec.add_argument("--input", required=True, help=".npy of [N, L, 3] poses (x, y, heading) at the prior's dt")
+    rec.add_argument("--output", required=True, help=".npy to write, same shape")
+    rec.add_argument("--params", default="params.yaml", help="for base.tracking_uri when resolving models:/ URIs")
+    rec.set_defaults(func=_prior_reconstruct)
+
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

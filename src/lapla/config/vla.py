@@ -1,0 +1,100 @@
+"""The `finetune` stage's params: the LaPla VLA (backbone, LoRA, heads, variant, training)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from lapla.config import KeyValueError, NonNegInt, PosInt, Section
+
+VARIANTS = ("M3", "M3_no_vqa", "M2", "M1", "ar_tokens")
+# LoRA on the language model's attention projections only (a plain q/k/v/o list would also hit
+# the image tokenizer's attention block, whose projections share those names).
+LORA_TARGETS = r".*text_model\.layers\.\d+\.self_attn\.(q_proj|k_proj|v_proj|o_proj)"
+
+
+class BackboneParams(Section):
+    """Emu3. ``path: null`` builds the embedded tiny, seeded, random Emu3 (plus a BPE tokenizer
+    trained on the dataset's text, and a briefly pretrained image tokenizer); a path loads a local
+    Emu3 checkpoint with ``local_files_only=True`` (and its own tokenizer)."""
+
+    path: str | None = None
+    seed: NonNegInt = 0
+    hidden_size: int = Field(64, ge=8, le=8192)
+    intermediate_size: int = Field(128, ge=8, le=65536)
+    num_layers: int = Field(2, ge=1, le=128)
+    num_heads: int = Field(4, ge=1, le=128)
+    text_vocab_size: int = Field(512, ge=300, le=200_000)  # BPE merges + bytes of the tiny tokenizer
+    image_size: int = Field(96, ge=16, le=1024)  # each view is resized to this square before the VQ
+    vq_codebook_size: int = Field(256, ge=2, le=65536)
+    vq_base_channels: int = Field(32, ge=32, le=512)  # a multiple of 32 (GroupNorm(32))
+    vq_levels: int = Field(5, ge=1, le=8)  # spatial downsampling 2^(levels-1): 96 px -> 6x6 tokens
+    vq_pretrain_steps: NonNegInt = 300  # reconstruction steps of the tiny image tokenizer (0: random)
+    vq_pretrain_batch: int = Field(16, ge=1, le=1024)
+    vq_pretrain_lr: float = Field(2e-3, gt=0, le=1)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.vq_base_channels % 32:
+            raise KeyValueError("vq_base_channels", self.vq_base_channels, "must be a multiple of 32")
+        if self.hidden_size % self.num_heads:
+            raise KeyValueError("num_heads", self.num_heads, f"must divide hidden_size {self.hidden_size}")
+        if self.image_size % (2 ** (self.vq_levels - 1)):
+            raise KeyValueError("image_size", self.image_size, f"must be a multiple of 2^(vq_levels-1)")
+        return self
+
+
+class LoraParams(Section):
+    r: int = Field(8, ge=1, le=1024)
+    alpha: float = Field(16.0, gt=0)
+    dropout: float = Field(0.0, ge=0, lt=1)
+    target_modules: str = LORA_TARGETS  # a regex over module names (peft full-match)
+
+
+class TrainParams(Section):
+    steps: PosInt = 300
+    batch_size: int = Field(8, ge=1, le=4096)
+    lr: float = Field(2e-3, gt=0, le=1)  # heads, queries, perturbations
+    lora_lr: float = Field(1e-3, gt=0, le=1)
+    weight_decay: float = Field(0.0, ge=0, le=1)
+    warmup_steps: NonNegInt = 20
+    num_workers: NonNegInt = 0
+    threads: NonNegInt = 0  # torch threads; 0 keeps torch's default
+    deterministic: bool = True
+    val_every_epochs: PosInt = 1
+    max_train_frames: NonNegInt = 0  # 0 = all (tests shrink it)
+    max_val_frames: NonNegInt = 0
+
+
+class Params(Section):
+    """The LaPla VLA and its fine-tuning (paper Sec. "Unified VLA Framework")."""
+
+    variant: Literal["M3", "M3_no_vqa", "M2", "M1", "ar_tokens"] = "M3"
+    data: str = "data/extract"
+    checkpoints: str = "models/finetune"  # a DVC persist out: `last.ckpt` resumes a killed run
+    output: str = "models/planner"
+    candidates: int = Field(20, ge=1, le=1024)  # N
+    deterministic: bool = False  # N = 1, zero perturbation
+    select: Literal["medoid", "mean", "first"] = "medoid"  # which candidate `plan` returns
+    smooth_l1_beta: float = Field(0.5, gt=0, le=10)
+    vqa_weight: float = Field(0.1, ge=0, le=100)  # lambda
+    vqa_pairs: int = Field(1, ge=1, le=16)  # QA pairs in the suffix of one sample
+    vqa_max_tokens: int = Field(48, ge=4, le=4096)
+    instruction: str = ("Command: {command}. Plan the next {seconds:g} seconds: avoid collisions, "
+                        "obey the traffic rules, and keep the trajectory kinematically feasible.")
+    hidden_mult: int = Field(2, ge=1, le=16)  # width of phi_hist / phi_fut / the M1 head, x hidden
+    kdisk_size: int = Field(128, ge=2, le=65536)  # ar_tokens: action vocabulary
+    strategy: Literal["auto", "ddp", "deepspeed"] = "auto"  # auto: CPU, DDP over gloo when devices > 1
+    devices: PosInt = 1
+    backbone: BackboneParams = BackboneParams()
+    lora: LoraParams = LoraParams()
+    train: TrainParams = TrainParams()
+
+    @property
+    def num_candidates(self) -> int:
+        return 1 if (self.deterministic or self.variant in ("M1", "ar_tokens")) else self.candidates
+
+    @property
+    def uses_vqa(self) -> bool:
+        return self.variant in ("M3", "M2", "M1") and self.vqa_weight > 0
