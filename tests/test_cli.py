@@ -137,8 +137,6 @@ def test_reconstruct_rejects_a_non_npy_file(frozen_prior, tmp_path, capsys):
     assert not out.exists()
 
 
-@pytest.mark.xfail(strict=True, raises=AttributeError, reason="src/lapla/cli.py, load_poses: an .npz archive loads as an NpzFile, "
-                                       "and poses.ndim raises AttributeError (a traceback) instead of exit 2")
 def test_reconstruct_rejects_an_npz_archive(frozen_prior, poses_file, tmp_path, capsys):
     path, poses = poses_file
     archive = tmp_path / "traj.npz"
@@ -168,10 +166,6 @@ def test_reconstruct_refuses_a_tampered_prior(frozen_prior, poses_file, tmp_path
     assert not out.exists()
 
 
-@pytest.mark.xfail(strict=True, raises=json.JSONDecodeError,
-                   reason="src/lapla/prior/frozen.py, load_frozen: a truncated manifest.json "
-                                       "raises json.JSONDecodeError, so `lapla prior reconstruct` dies with a "
-                                       "traceback instead of exit 1")
 def test_reconstruct_refuses_a_truncated_manifest(frozen_prior, poses_file, tmp_path, capsys):
     path, _ = poses_file
     prior = tmp_path / "prior"

@@ -185,9 +185,11 @@ def test_dead_codes_are_counted_then_revived_from_the_batch():
     assert model.dead_codes()[0] == len(dead)
     batch = bicycle_features(8, seed=5)
     model.train()
+    before = model.revived_codes
     with torch.no_grad():
         z = model.encode(batch).reshape(-1, model.config.latent_dim)  # layer 0 quantizes z itself
         model.reconstruct(batch)
+    assert model.revived_codes - before >= len(dead)  # each replaced code is counted
     revived = book.embed[0, dead]
     assert (revived.abs() < 1e3).all(), "dead codes were not replaced"
     distance = torch.cdist(revived, z).min(dim=1).values
@@ -354,9 +356,6 @@ def test_missing_manifest_or_file_is_refused(frozen_dir, tmp_path):
         load_frozen(tmp_path / "nowhere")
 
 
-@pytest.mark.xfail(strict=True, raises=json.JSONDecodeError,
-                   reason="src/lapla/prior/frozen.py, load_frozen: a truncated (half-copied) "
-                                       "manifest.json raises json.JSONDecodeError, not PriorArtifactError")
 def test_truncated_manifest_is_refused(frozen_dir, tmp_path):
     art = tampered_copy(frozen_dir, tmp_path)
     text = (art / "manifest.json").read_text()
@@ -365,11 +364,6 @@ def test_truncated_manifest_is_refused(frozen_dir, tmp_path):
         load_frozen(art)
 
 
-@pytest.mark.xfail(strict=True, raises=pytest.fail.Exception,
-                   reason="src/lapla/prior/frozen.py, load_frozen: only the files the manifest "
-                                       "lists are checked, so a manifest without model.safetensors (or with "
-                                       "an artifact_sha256 that does not match its file hashes) lets "
-                                       "modified weights load")
 def test_manifest_must_cover_weights_and_config(frozen_dir, tmp_path):
     art = tampered_copy(frozen_dir, tmp_path)
     manifest = json.loads((art / "manifest.json").read_text())
@@ -399,16 +393,9 @@ BUILD_BUG = "src/lapla/prior/frozen.py, _build (load_prior, export_frozen, load_
 
 @pytest.mark.parametrize("edit", [
     pytest.param(_config_too_many_layers, id="extra-layer"),
-    pytest.param(_config_wider, id="size-mismatch", marks=pytest.mark.xfail(
-        strict=True, raises=RuntimeError, reason=BUILD_BUG + "a config.json whose sizes do not fit the weights "
-        "raises torch's RuntimeError (size mismatch) instead of PriorArtifactError, so the freeze stage, which "
-        "catches only PriorArtifactError, dies with a traceback")),
-    pytest.param(_config_unknown_key, id="unknown-key", marks=pytest.mark.xfail(
-        strict=True, raises=TypeError, reason=BUILD_BUG + "a config.json with an unknown key raises TypeError "
-        "from PriorConfig(**d) instead of PriorArtifactError")),
-    pytest.param(None, id="malformed-json", marks=pytest.mark.xfail(
-        strict=True, raises=json.JSONDecodeError, reason=BUILD_BUG + "a malformed config.json raises "
-        "json.JSONDecodeError instead of PriorArtifactError")),
+    pytest.param(_config_wider, id="size-mismatch"),
+    pytest.param(_config_unknown_key, id="unknown-key"),
+    pytest.param(None, id="malformed-json"),
 ])
 def test_config_that_does_not_fit_the_weights_is_refused(edit, frozen_dir, tmp_path):
     """A saved prior (no manifest: load_prior, and export_frozen before it freezes) whose config.json
@@ -447,10 +434,12 @@ def test_fit_prior_metrics_and_beats_untrained(trained, corpus):
     assert final["fde"] >= final["ade"] > 0
     assert module.history and module.history[-1]["step"] == 20 and "val/ade" in module.history[-1]
     assert not module.model.training
-    assert config.feature_scale != (1.0, 1.0, 1.0)  # fitted on the train windows and saved with the weights
-    torch.testing.assert_close(module.model.feature_scale, torch.tensor(config.feature_scale))
+    fitted = module.model.config
+    assert fitted.feature_scale != (1.0, 1.0, 1.0)  # fitted on the train windows and saved with the weights
+    assert config.feature_scale == (1.0, 1.0, 1.0)  # the caller's config is not modified
+    torch.testing.assert_close(module.model.feature_scale, torch.tensor(fitted.feature_scale))
     torch.manual_seed(0)
-    untrained = evaluate(ResidualVQVAE(config), corpus.val)
+    untrained = evaluate(ResidualVQVAE(fitted), corpus.val)
     assert final["ade"] < 0.7 * untrained["ade"], (final["ade"], untrained["ade"])
     # evaluate() on the trained module reproduces the final metrics and leaves the mode alone
     again = evaluate(module.model, corpus.val)
@@ -678,9 +667,6 @@ def test_freeze_stage_refuses_bad_params(tmp_path):
     assert not (tmp_path / "models").exists() and not (tmp_path / "mlflow.db").exists()
 
 
-@pytest.mark.xfail(strict=True, raises=MlflowException,
-                   reason="src/lapla/prior/frozen.py, resolve/load_frozen: an unknown models:/ "
-                                       "name or alias raises MlflowException, not PriorArtifactError")
 def test_unknown_registered_alias_is_a_prior_artifact_error(freeze_project, monkeypatch):
     import mlflow
 

@@ -80,6 +80,8 @@ def load_poses(path: str):
         poses = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as e:
         raise ValueError(f"{path}: cannot read a .npy array ({e})") from None
+    if not isinstance(poses, np.ndarray):  # an .npz archive loads as a mapping of arrays
+        raise ValueError(f"{path}: expected a single .npy array, got an .npz archive")
     if poses.ndim != 3 or poses.shape[-1] != 3:
         raise ValueError(f"{path}: expected shape [N, L, 3] (x, y, heading), got {list(poses.shape)}")
     if poses.shape[0] == 0:

@@ -26,12 +26,12 @@ class BackboneParams(Section):
     num_layers: int = Field(2, ge=1, le=128)
     num_heads: int = Field(4, ge=1, le=128)
     text_vocab_size: int = Field(512, ge=300, le=200_000)  # BPE merges + bytes of the tiny tokenizer
-    image_size: int = Field(96, ge=16, le=1024)  # each view is resized to this square before the VQ
+    image_size: int = Field(48, ge=16, le=1024)  # each view is resized to this square before the VQ
     vq_codebook_size: int = Field(256, ge=2, le=65536)
     vq_base_channels: int = Field(32, ge=32, le=512)  # a multiple of 32 (GroupNorm(32))
-    vq_levels: int = Field(5, ge=1, le=8)  # spatial downsampling 2^(levels-1): 96 px -> 6x6 tokens
-    vq_pretrain_steps: NonNegInt = 300  # reconstruction steps of the tiny image tokenizer (0: random)
-    vq_pretrain_batch: int = Field(16, ge=1, le=1024)
+    vq_levels: int = Field(4, ge=1, le=8)  # spatial downsampling 2^(levels-1): 48 px -> 6x6 tokens
+    vq_pretrain_steps: NonNegInt = 150  # reconstruction steps of the tiny image tokenizer (0: random)
+    vq_pretrain_batch: int = Field(8, ge=1, le=1024)
     vq_pretrain_lr: float = Field(2e-3, gt=0, le=1)
 
     @model_validator(mode="after")

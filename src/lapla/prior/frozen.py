@@ -39,18 +39,38 @@ def save_prior(model: ResidualVQVAE, directory: str | Path) -> None:
         (tmp / CONFIG).write_text(json.dumps(model.config.to_dict(), indent=2, sort_keys=True))
 
 
+def _read_json(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise PriorArtifactError(f"{path}: not readable JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise PriorArtifactError(f"{path}: expected a JSON object")
+    return data
+
+
 def _build(directory: Path) -> ResidualVQVAE:
     for name in (WEIGHTS, CONFIG):
         if not (directory / name).is_file():
             raise PriorArtifactError(f"{directory}: missing {name}")
-    config = PriorConfig.from_dict(json.loads((directory / CONFIG).read_text()))
-    model = ResidualVQVAE(config)
-    state = load_file(str(directory / WEIGHTS))
-    missing, unexpected = model.load_state_dict(state, strict=False)
+    try:
+        config = PriorConfig.from_dict(_read_json(directory / CONFIG))
+        model = ResidualVQVAE(config)
+    except (TypeError, KeyError, ValueError) as e:
+        raise PriorArtifactError(f"{directory / CONFIG}: not a valid prior config ({e})") from None
+    try:
+        state = load_file(str(directory / WEIGHTS))
+        missing, unexpected = model.load_state_dict(state, strict=False)
+    except (OSError, RuntimeError, ValueError) as e:  # unreadable file, or tensor shapes that do not fit
+        raise PriorArtifactError(f"{directory / WEIGHTS}: weights do not fit the config ({str(e)[:300]})") from None
     if missing or unexpected:
         raise PriorArtifactError(f"{directory / WEIGHTS}: weights do not fit the config "
                                  f"(missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]})")
     return model
+
+
+def _artifact_sha256(files: dict[str, str]) -> str:
+    return hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest()
 
 
 def load_prior(directory: str | Path) -> ResidualVQVAE:
@@ -62,13 +82,16 @@ def export_frozen(source: str | Path, target: str | Path) -> dict:
     """Copy a saved prior into a frozen artifact with its sha256 manifest; returns the manifest."""
     source = Path(source)
     model = _build(source)  # refuse to freeze something that does not load
+    untrained = [i for i, layer in enumerate(model.quantizer.layers) if not bool(layer._codebook.initted)]
+    if untrained:
+        raise PriorArtifactError(f"{source}: codebooks of layers {untrained} were never initialised (an untrained prior)")
     with atomic_directory(target) as tmp:
         for name in (WEIGHTS, CONFIG):
             (tmp / name).write_bytes((source / name).read_bytes())
         files = {name: file_sha256(tmp / name) for name in (WEIGHTS, CONFIG)}
         manifest = {
             "files": files,
-            "artifact_sha256": hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest(),
+            "artifact_sha256": _artifact_sha256(files),
             "config": model.config.to_dict(),
             "parameters": sum(p.numel() for p in model.parameters()),
         }
@@ -81,8 +104,13 @@ def resolve(path_or_uri: str | Path) -> Path:
     text = str(path_or_uri)
     if text.startswith(("models:/", "runs:/", "mlflow-artifacts:/")):
         import mlflow
+        from mlflow.exceptions import MlflowException
 
-        return Path(mlflow.artifacts.download_artifacts(artifact_uri=text))
+        try:
+            return Path(mlflow.artifacts.download_artifacts(artifact_uri=text))
+        except (MlflowException, OSError) as e:
+            raise PriorArtifactError(f"{text}: cannot be resolved in the tracking store "
+                                     f"{mlflow.get_tracking_uri()} ({str(e)[:200]})") from None
     path = Path(text)
     if not path.is_dir():
         raise PriorArtifactError(f"{text}: not a directory and not an MLflow models:/ or runs:/ URI")
@@ -95,8 +123,13 @@ def load_frozen(path_or_uri: str | Path) -> ResidualVQVAE:
     manifest_path = directory / MANIFEST
     if not manifest_path.is_file():
         raise PriorArtifactError(f"{directory}: no {MANIFEST}; only artifacts of the freeze stage can be loaded frozen")
-    manifest = json.loads(manifest_path.read_text())
-    for name, expected in manifest["files"].items():
+    manifest = _read_json(manifest_path)
+    files = manifest.get("files")
+    if not isinstance(files, dict) or set(files) != {WEIGHTS, CONFIG}:
+        raise PriorArtifactError(f"{manifest_path}: must list the sha256 of exactly {WEIGHTS} and {CONFIG}")
+    if manifest.get("artifact_sha256") != _artifact_sha256(files):
+        raise PriorArtifactError(f"{manifest_path}: artifact_sha256 does not match its file hashes")
+    for name, expected in files.items():
         if not (directory / name).is_file():
             raise PriorArtifactError(f"{directory}: missing {name}")
         actual = file_sha256(directory / name)

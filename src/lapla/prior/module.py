@@ -60,8 +60,8 @@ class PriorModule(L.LightningModule):
         self.history: list[dict] = []  # one row per validation, for the DVC plots
 
     def training_step(self, windows: torch.Tensor, batch_idx: int) -> torch.Tensor:
-        self.revivals += sum(self.model.dead_codes())  # revived by this forward
         loss, info = self.model.loss(features_from_poses(windows))
+        self.revivals = self.model.revived_codes
         self.log_dict({"train/loss": loss.detach(), "train/recon_loss": info["recon_loss"],
                        "train/commit_loss": info["commit_loss"],
                        "train/dead_code_revivals": float(self.revivals)}, on_step=True, prog_bar=False)

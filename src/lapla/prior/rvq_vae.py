@@ -97,6 +97,18 @@ class ResidualVQVAE(nn.Module):
         )
         self.f_dec = MLP(d, h, 3)
         self.register_buffer("feature_scale", torch.tensor(config.feature_scale, dtype=torch.float32))
+        self.revived_codes = 0  # dead codes replaced by batch samples so far (training forwards)
+        for layer in self.quantizer.layers:
+            layer._codebook.replace = self._counting(layer._codebook.replace)
+
+    def _counting(self, replace):
+        """Wrap a codebook's dead-code replacement so that each revived code is counted once."""
+
+        def counted(batch_samples, batch_mask, seq_mask=None):
+            self.revived_codes += int(batch_mask.sum())
+            return replace(batch_samples, batch_mask, seq_mask)
+
+        return counted
 
     def set_feature_scale(self, scale) -> None:
         self.feature_scale.copy_(torch.as_tensor(scale, dtype=torch.float32))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -50,7 +51,7 @@ def fit_prior(config: PriorConfig, corpus: Corpus, train, seed: int, logger=None
     L.seed_everything(seed, workers=True, verbose=False)
     if train.threads:
         torch.set_num_threads(train.threads)
-    config.feature_scale = feature_scale(corpus.train)
+    config = dataclasses.replace(config, feature_scale=feature_scale(corpus.train))
     module = PriorModule(config, lr=train.lr, weight_decay=train.weight_decay, max_steps=train.steps)
     g = torch.Generator().manual_seed(seed)
     loader = DataLoader(TensorDataset(corpus.train), batch_size=train.batch_size, shuffle=True, generator=g,

@@ -1,0 +1,168 @@
+"""Frames -> model inputs. The frozen image tokenizer runs once per frame (its visual token ids are
+cached for training); the rest of the sequence is built per sample.
+
+Determinism: an epoch's order is a permutation seeded by (seed, epoch) (:class:`EpochSampler`,
+whose epoch Lightning sets), and the VQA pairs of a sample are drawn with a generator seeded by
+(seed, epoch, index), so a run resumed at an epoch boundary sees exactly the batches of an
+uninterrupted one, whatever the number of DataLoader workers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from lapla.data.images import decode_image
+from lapla.data.shards import iter_frames
+from lapla.vla.backbone import to_pixels, visual_token_ids
+from lapla.vla.sequence import IGNORE, history_features, vqa_tokens
+
+COLUMNS = ["sample_id", "images", "ego_history", "history_valid", "ego_future", "future_valid", "command", "vqa",
+           "speed"]
+
+
+@dataclass
+class Encoded:
+    sample_id: list[str]
+    visual_ids: torch.Tensor  # (M, L_V) long
+    hist_feat: torch.Tensor  # (M, P, 3)
+    future: torch.Tensor  # (M, T, 3)
+    future_valid: torch.Tensor  # (M, T) bool
+    command: torch.Tensor  # (M,)
+    vqa: list[list[tuple[str, str]]]
+
+    def __len__(self):
+        return len(self.sample_id)
+
+
+def frame_images(images: list, image_size: int, blank: bool = False) -> torch.Tensor:
+    """A frame's (H+1)*C views (encoded bytes or (H, W, 3) uint8 arrays) -> pixels (M, 3, S, S)."""
+    arrays = [decode_image(im) if isinstance(im, (bytes, bytearray, memoryview)) else np.asarray(im) for im in images]
+    if blank:
+        arrays = [np.zeros_like(a) for a in arrays]
+    return to_pixels(arrays, image_size)
+
+
+def read_rows(root: str, split: str, limit: int = 0) -> list[dict]:
+    rows = []
+    for row in iter_frames(root, split, columns=COLUMNS):
+        rows.append(row)
+        if limit and len(rows) >= limit:
+            break
+    return rows
+
+
+@torch.no_grad()
+def encode_rows(rows: list[dict], backbone, image_size: int, history_steps: int, future_steps: int,
+                blank: bool = False, chunk: int = 16) -> Encoded:
+    vis = []
+    for s in range(0, len(rows), chunk):
+        part = rows[s : s + chunk]
+        px = torch.cat([frame_images(r["images"], image_size, blank) for r in part])
+        vis.append(visual_token_ids(backbone, px).view(len(part), -1))
+    p, f = history_steps + 1, future_steps
+    return Encoded(
+        sample_id=[r["sample_id"] for r in rows],
+        visual_ids=torch.cat(vis) if vis else torch.zeros(0, 0, dtype=torch.long),
+        hist_feat=torch.from_numpy(np.stack([history_features(np.asarray(r["ego_history"], np.float32).reshape(p, 3),
+                                                              r["history_valid"]) for r in rows])),
+        future=torch.tensor(np.stack([np.asarray(r["ego_future"], np.float32).reshape(f, 3) for r in rows])),
+        future_valid=torch.tensor(np.stack([np.asarray(r["future_valid"], bool) for r in rows])),
+        command=torch.tensor([int(r["command"]) for r in rows], dtype=torch.long),
+        vqa=[[(qa["question"], qa["answer"]) for qa in r["vqa"]] for r in rows],
+    )
+
+
+class EpochSampler(Sampler):
+    """Yields ``epoch * n + index`` keys: a (seed, epoch)-seeded permutation (or the identity)."""
+
+    def __init__(self, n: int, seed: int, shuffle: bool):
+        self.n, self.seed, self.shuffle, self.epoch = n, seed, shuffle, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self):
+        return self.n
+
+    def __iter__(self):
+        order = (torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed * 100_003 + self.epoch))
+                 if self.shuffle else torch.arange(self.n))
+        return iter((self.epoch * self.n + order).tolist())
+
+
+class VLADataset(Dataset):
+    def __init__(self, enc: Encoded, tokenizer, seed: int, vqa_pairs: int, vqa_max_tokens: int, with_vqa: bool):
+        self.enc, self.tok, self.seed = enc, tokenizer, seed
+        self.vqa_pairs, self.vqa_max_tokens, self.with_vqa = vqa_pairs, vqa_max_tokens, with_vqa
+
+    def __len__(self):
+        return len(self.enc)
+
+    def __getitem__(self, key: int) -> dict:
+        n = len(self.enc)
+        epoch, i = divmod(int(key), n)
+        e = self.enc
+        item = {"visual_ids": e.visual_ids[i], "hist_feat": e.hist_feat[i], "future": e.future[i],
+                "future_valid": e.future_valid[i], "command": e.command[i], "index": i}
+        if self.with_vqa:
+            pairs = e.vqa[i]
+            rng = np.random.default_rng([self.seed, epoch, i])
+            pick = rng.choice(len(pairs), size=min(self.vqa_pairs, len(pairs)), replace=False) if pairs else []
+            ids, labels = vqa_tokens(self.tok, [pairs[j] for j in pick], self.vqa_max_tokens)
+            item["vqa_ids"], item["vqa_labels"] = ids, labels
+        return item
+
+
+def make_collate(pad_id: int):
+    def collate(items: list[dict]) -> dict:
+        out = {k: torch.stack([it[k] for it in items]) for k in ("visual_ids", "hist_feat", "future",
+                                                                   "future_valid", "command")}
+        out["index"] = torch.tensor([it["index"] for it in items])
+        if "vqa_ids" in items[0]:
+            n = max(len(it["vqa_ids"]) for it in items)
+            ids = torch.full((len(items), n), pad_id, dtype=torch.long)
+            labels = torch.full((len(items), n), IGNORE, dtype=torch.long)
+            mask = torch.zeros((len(items), n), dtype=torch.long)
+            for r, it in enumerate(items):
+                k = len(it["vqa_ids"])
+                ids[r, :k] = torch.tensor(it["vqa_ids"], dtype=torch.long)
+                labels[r, :k] = torch.tensor(it["vqa_labels"], dtype=torch.long)
+                mask[r, :k] = 1
+            out.update(vqa_ids=ids, vqa_labels=labels, vqa_mask=mask)
+        return out
+
+    return collate
+
+
+class VLADataModule(L.LightningDataModule):
+    """Train/val loaders over encoded frames (see :func:`encode_rows`)."""
+
+    def __init__(self, train: Encoded, val: Encoded, tokenizer, params, seed: int):
+        super().__init__()
+        self.train_enc, self.val_enc, self.tok, self.params, self.seed = train, val, tokenizer, params, seed
+
+    def _loader(self, enc: Encoded, train: bool) -> DataLoader:
+        t = self.params.train
+        ds = VLADataset(enc, self.tok, self.seed, self.params.vqa_pairs, self.params.vqa_max_tokens,
+                        with_vqa=train and self.params.uses_vqa)
+        workers = t.num_workers
+        return DataLoader(ds, batch_size=t.batch_size, sampler=EpochSampler(len(ds), self.seed, shuffle=train),
+                          drop_last=train and len(ds) >= t.batch_size, num_workers=workers,
+                          persistent_workers=False, collate_fn=make_collate(self.tok.pad_token_id),
+                          worker_init_fn=_seed_worker if workers else None)
+
+    def train_dataloader(self):
+        return self._loader(self.train_enc, True)
+
+    def val_dataloader(self):
+        return self._loader(self.val_enc, False)
+
+
+def _seed_worker(worker_id: int) -> None:
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)

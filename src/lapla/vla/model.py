@@ -1,0 +1,144 @@
+"""The LaPla VLA: one causal forward pass over X = [V, A, N, P, (Q)] on an Emu3 backbone.
+
+Trainable, and nothing else: the LoRA adapters (peft, on the language model's attention
+projections, selected by a regex so the image tokenizer's attention is left alone), the action
+queries P, phi_hist, phi_fut and the perturbation bases/scales. Variants: ``M3`` (frozen prior
+decoder), ``M3_no_vqa`` (same, no VQA suffix), ``M2`` (a trainable copy of the prior decoder,
+initialised from it), ``M1`` (an MLP regressing waypoints from the query states; no prior). The
+frozen backbone and prior stay in eval mode even while the module trains (no dropout, the prior's
+EMA codebooks never update). Hidden states come from the base model's ``last_hidden_state``.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from peft import LoraConfig, inject_adapter_in_model
+from torch import nn
+
+from lapla.vla.heads import MLP, Perturbation, waypoints
+from lapla.vla.sequence import SequenceLayout, instruction_table
+
+M1_FEATURE_SCALE = (5.0, 5.0, 1.0)
+
+
+class LaPlaModel(nn.Module):
+    def __init__(self, backbone, tokenizer, prior, params, future_steps: int, history_steps: int, n_visual: int,
+                 dt: float):
+        super().__init__()
+        self.params, self.variant = params, params.variant
+        self.T, self.P = future_steps, history_steps
+        for p in backbone.parameters():
+            p.requires_grad_(False)
+        lora = LoraConfig(r=params.lora.r, lora_alpha=params.lora.alpha, lora_dropout=params.lora.dropout,
+                          target_modules=params.lora.target_modules, bias="none")
+        self.emu = inject_adapter_in_model(lora, backbone)
+        self.tokenizer = tokenizer
+        d = backbone.config.text_config.hidden_size
+        wide = d * params.hidden_mult
+        self.prior = prior if self.variant != "M1" else None
+        if self.prior is not None:
+            for p in self.prior.parameters():
+                p.requires_grad_(False)
+        g = torch.Generator().manual_seed(params.backbone.seed + 1)
+        self.queries = nn.Parameter(torch.randn(self.T, d, generator=g) * 0.02)
+        d_hist = prior.config.latent_dim if self.prior is not None else 3
+        self.phi_hist = MLP(d_hist, wide, d)
+        if self.variant == "M1":
+            self.head = MLP(d, wide, 3)
+        else:
+            d_z = prior.config.latent_dim
+            self.phi_fut = MLP(d, wide, d_z)
+            self.perturb = Perturbation(params.num_candidates, d_z, deterministic=params.num_candidates == 1,
+                                        seed=params.backbone.seed + 2)
+            if self.variant == "M2":
+                self.decoder = copy.deepcopy(prior.f_dec)
+                for p in self.decoder.parameters():
+                    p.requires_grad_(True)
+        table, mask = instruction_table(tokenizer, params.instruction, future_steps * dt)
+        self.register_buffer("instr_table", table, persistent=False)
+        self.register_buffer("instr_mask", mask, persistent=False)
+        self.seq = SequenceLayout(n_visual, history_steps, table.shape[1], future_steps, params.vqa_max_tokens)
+
+    # ------------------------------------------------------------------ pieces
+    @property
+    def text_model(self):
+        return self.emu.model.text_model
+
+    def embed(self, ids: torch.Tensor) -> torch.Tensor:
+        return self.text_model.embed_tokens(ids)
+
+    def history_latents(self, hist_feat: torch.Tensor) -> torch.Tensor:
+        """(B, P, 3) ego-history features -> (B, P, d_z) z_q from the frozen encoder + quantizer."""
+        if self.prior is None:
+            return hist_feat / hist_feat.new_tensor(M1_FEATURE_SCALE)
+        with torch.no_grad():
+            z_q, _, _ = self.prior.quantize(self.prior.encode(hist_feat))
+        return z_q
+
+    def decode(self, h: torch.Tensor) -> torch.Tensor:
+        """Query states (B, T, d) -> candidates (B, N, T, 3) (x, y, heading)."""
+        if self.variant == "M1":
+            return self.head(h)[:, None]
+        z = self.perturb(self.phi_fut(h))
+        if self.variant == "M2":
+            feats = self.decoder(z) * self.prior.feature_scale
+        else:
+            feats = self.prior.decode(z)
+        return waypoints(feats)
+
+    def prefix_embeddings(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        vis = self.embed(batch["visual_ids"])
+        b = vis.shape[0]
+        hist = self.phi_hist(self.history_latents(batch["hist_feat"])).to(vis.dtype)
+        cmd = batch["command"].long()
+        instr = self.embed(self.instr_table[cmd])
+        q = self.queries[None].expand(b, -1, -1).to(vis.dtype)
+        ones = lambda n: torch.ones(b, n, dtype=torch.long, device=vis.device)  # noqa: E731
+        emb = torch.cat([vis, hist, instr, q], dim=1)
+        mask = torch.cat([ones(vis.shape[1]), ones(hist.shape[1]), self.instr_mask[cmd], ones(q.shape[1])], dim=1)
+        return emb, mask
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, batch: dict, with_vqa: bool = False) -> dict:
+        emb, mask = self.prefix_embeddings(batch)
+        use_vqa = with_vqa and "vqa_ids" in batch and batch["vqa_ids"].shape[1] > 0
+        if use_vqa:
+            emb = torch.cat([emb, self.embed(batch["vqa_ids"])], dim=1)
+            mask = torch.cat([mask, batch["vqa_mask"]], dim=1)
+        h = self.text_model(inputs_embeds=emb, attention_mask=mask).last_hidden_state
+        qs = self.seq.query_start
+        hq = h[:, qs : qs + self.T]
+        out = {"candidates": self.decode(hq.float()), "query_states": hq}
+        if use_vqa:
+            start = self.seq.prefix_length - 1  # the last query predicts the first VQA token
+            out["vqa_logits"] = self.emu.lm_head(h[:, start : start + batch["vqa_ids"].shape[1]])
+        return out
+
+    # ------------------------------------------------------------------ state
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.emu.eval()
+        if self.prior is not None:
+            self.prior.eval()
+        return self
+
+    def trainable_names(self) -> list[str]:
+        return [n for n, p in self.named_parameters() if p.requires_grad]
+
+    def trainable_state_dict(self) -> dict[str, torch.Tensor]:
+        names = set(self.trainable_names())
+        return {k: v.detach().contiguous() for k, v in self.state_dict().items() if k in names}
+
+    def load_trainable(self, state: dict[str, torch.Tensor]) -> None:
+        names = set(self.trainable_names())
+        if set(state) != names:
+            raise ValueError(f"trained state does not fit the model: missing {sorted(names - set(state))[:5]}, "
+                             f"unexpected {sorted(set(state) - names)[:5]}")
+        self.load_state_dict(state, strict=False)
+
+    def parameter_counts(self) -> dict[str, int]:
+        return {"backbone": sum(p.numel() for n, p in self.emu.named_parameters() if "lora_" not in n),
+                "trainable": sum(p.numel() for p in self.parameters() if p.requires_grad),
+                "lora": sum(p.numel() for n, p in self.emu.named_parameters() if "lora_" in n)}

@@ -1,0 +1,300 @@
+"""Lightning training of the LaPla VLA, resumable, with checkpoints that hold only what is trained.
+
+:func:`fit_vla` is the whole `finetune` stage minus the tracking: backbone (built and saved for
+the tiny profile, or loaded from a local checkpoint), frames encoded once by the frozen image
+tokenizer, the LightningModule + DataModule, a ``last.ckpt`` in ``vla.checkpoints`` written at each
+epoch end and at the end of training, and a resume from it when the run's config hash matches
+(a fresh start, said on stdout, when it does not).
+
+A checkpoint's ``state_dict`` holds the trained tensors only (LoRA adapters, queries, phi_hist,
+phi_fut, perturbations; the M2 decoder copy; ar_tokens' new token rows), plus the optimizer and
+scheduler state, the typed config and its hash (``lapla_config``, ``lapla_config_hash``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from pathlib import Path
+
+import lightning as L
+import torch
+import torch.nn.functional as F
+
+from lapla.vla.heads import bon_loss, select
+
+LAST = "last.ckpt"
+HORIZONS = (1.0, 2.0, 3.0)
+UNHASHED_TRAIN_KEYS = ("num_workers", "threads")  # do not change the result
+
+
+def config_hash(config: dict) -> str:
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def run_config(params, layout, seed: int, prior_sha256: str, dataset_digest: str) -> dict:
+    vla = params.model_dump()
+    for k in UNHASHED_TRAIN_KEYS:
+        vla["train"].pop(k)
+    return {"vla": vla, "seed": seed, "prior_sha256": prior_sha256, "dataset_digest": dataset_digest,
+            "layout": {k: getattr(layout, k) for k in ("cameras", "history_frames", "history_steps",
+                                                        "future_steps", "dt")}}
+
+
+class VLAModule(L.LightningModule):
+    def __init__(self, model, params, dt: float, config: dict | None = None):
+        super().__init__()
+        self.model, self.params, self.dt = model, params, dt
+        self.config = config or {}
+        self.config_hash = config_hash(self.config)
+        self.strict_loading = False  # checkpoints hold only the trained tensors
+        self._tick = None
+        self._val: list[torch.Tensor] = []
+
+    # ------------------------------------------------------------------ steps
+    def losses(self, batch: dict) -> dict:
+        out = self.model(batch, with_vqa=self.params.uses_vqa)
+        plan, _ = bon_loss(out["candidates"], batch["future"], batch["future_valid"], self.params.smooth_l1_beta)
+        res = {"loss_plan": plan, "loss": plan}
+        if "vqa_logits" in out:
+            vqa = F.cross_entropy(out["vqa_logits"].flatten(0, 1).float(), batch["vqa_labels"].flatten(),
+                                  ignore_index=-100)
+            res["loss_vqa"] = vqa
+            res["loss"] = plan + self.params.vqa_weight * vqa
+        return res
+
+    def training_step(self, batch, batch_idx):
+        res = self.losses(batch)
+        b = len(batch["future"])
+        self.log("train/loss_plan", res["loss_plan"], batch_size=b, prog_bar=True)
+        if "loss_vqa" in res:
+            self.log("train/loss_vqa", res["loss_vqa"], batch_size=b)
+        self.log("train/loss", res["loss"], batch_size=b)
+        self.log("lr", self.optimizers().param_groups[0]["lr"], batch_size=b)
+        now = time.perf_counter()
+        if self._tick is not None:
+            self.log("samples/s", b * self.trainer.world_size / (now - self._tick), batch_size=b)
+        self._tick = now
+        return res["loss"]
+
+    def validation_step(self, batch, batch_idx):
+        out = self.model(batch)
+        self._val.append(horizon_errors(out["candidates"], batch["future"], batch["future_valid"], self.dt,
+                                        self.params.select).detach())
+
+    def on_validation_epoch_end(self):
+        if not self._val:
+            return
+        stats = torch.cat(self._val).sum(0)  # sums and counts per horizon
+        self._val.clear()
+        stats = self.all_gather(stats).reshape(-1, *stats.shape).sum(0)
+        for k, s in enumerate(HORIZONS):
+            if stats[1, k] > 0:
+                self.log(f"val/l2_{s:g}s", stats[0, k] / stats[1, k], rank_zero_only=True, sync_dist=False)
+        self._tick = None
+
+    def configure_optimizers(self):
+        t = self.params.train
+        lora = [p for n, p in self.model.named_parameters() if p.requires_grad and "lora_" in n]
+        rest = [p for n, p in self.model.named_parameters() if p.requires_grad and "lora_" not in n]
+        groups = [g for g in ({"params": lora, "lr": t.lora_lr}, {"params": rest, "lr": t.lr}) if g["params"]]
+        opt = torch.optim.AdamW(groups, weight_decay=t.weight_decay)
+        total, warm = t.steps, t.warmup_steps
+
+        def factor(step: int) -> float:
+            if step < warm:
+                return (step + 1) / (warm + 1)
+            return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm)))) * 0.95 + 0.05
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    # ------------------------------------------------------------------ checkpoints
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        keep = {f"model.{n}" for n in self.model.trainable_names()}
+        checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items() if k in keep}
+        checkpoint["lapla_config"] = self.config
+        checkpoint["lapla_config_hash"] = self.config_hash
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        keep = {f"model.{n}" for n in self.model.trainable_names()}
+        if set(checkpoint["state_dict"]) != keep:
+            raise ValueError("checkpoint does not hold this model's trained tensors")
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.model.train(mode)  # keeps the frozen parts in eval mode
+        return self
+
+
+def horizon_errors(candidates, future, valid, dt: float, how: str) -> torch.Tensor:
+    """(B, 2, len(HORIZONS)): per sample, the L2 (m) of the selected plan at 1/2/3 s (UniAD-style,
+    at that step) and whether that step is valid."""
+    plan = select(candidates, how)
+    err = torch.linalg.norm(plan[..., :2] - future[..., :2], dim=-1)  # B T
+    cols = []
+    for s in HORIZONS:
+        t = int(round(s / dt)) - 1
+        if t < err.shape[1]:
+            v = valid[:, t].float()
+            cols.append(torch.stack([err[:, t] * v, v], dim=1))
+        else:
+            cols.append(torch.zeros(len(err), 2, device=err.device))
+    return torch.stack(cols, dim=2)
+
+
+@torch.no_grad()
+def evaluate(model, loader, dt: float) -> tuple[dict, torch.Tensor]:
+    """val/l2_{1,2,3}s of the selected plan over a loader (no VQA suffix)."""
+    model.eval()
+    stats, preds = [], []
+    for batch in loader:
+        out = model(batch)
+        stats.append(horizon_errors(out["candidates"], batch["future"], batch["future_valid"],
+                                    dt, model.params.select))
+        preds.append(select(out["candidates"], model.params.select))
+    s = torch.cat(stats).sum(0)
+    res = {f"l2_{h:g}s": float(s[0, k] / s[1, k]) for k, h in enumerate(HORIZONS) if s[1, k] > 0}
+    res["l2_avg"] = sum(res.values()) / max(1, len(res))
+    return res, torch.cat(preds)
+
+
+def strategy_for(params):
+    if params.strategy == "deepspeed":
+        raise NotImplementedError("vla.strategy = 'deepspeed' is not yet supported (a CPU DeepSpeed strategy is "
+                                  "being written); use 'auto' or 'ddp'")
+    if params.devices > 1 or params.strategy == "ddp":
+        from lightning.pytorch.strategies import DDPStrategy
+
+        return DDPStrategy(process_group_backend="gloo")
+    return "auto"
+
+
+def prepare_checkpoints(directory: str | Path, expected_hash: str, log=print) -> Path | None:
+    """The ``last.ckpt`` to resume from, or None after clearing a folder of another config."""
+    directory = Path(directory)
+    last = directory / LAST
+    if not last.is_file():
+        return None
+    try:
+        ckpt = torch.load(last, map_location="cpu", weights_only=False)
+        found = ckpt.get("lapla_config_hash")
+        step = ckpt.get("global_step")
+    except Exception as e:  # a truncated file from a kill during the write
+        found, step = f"unreadable ({type(e).__name__})", None
+    if found == expected_hash:
+        log(f"finetune: resuming from {last} (step {step}, config {expected_hash})")
+        return last
+    log(f"finetune: {last} is from another config ({found} != {expected_hash}): starting fresh")
+    for p in directory.glob("*.ckpt"):
+        p.unlink()
+    return None
+
+
+# ---------------------------------------------------------------------- the stage's logic
+def backbone_spec(params, dataset_digest: str) -> dict:
+    if params.backbone.path:
+        return {"kind": "checkpoint", "path": params.backbone.path}
+    return {"kind": "tiny", "params": params.backbone.model_dump(), "dataset_digest": dataset_digest,
+            "weights": "saved (the image tokenizer is pretrained on the dataset)"}
+
+
+def prepare_backbone(params, data_root: str, history_steps: int, future_steps: int, dt: float,
+                     dataset_digest: str, log=print):
+    """(backbone, tokenizer, directory): the tiny one built once per spec and saved under
+    ``<checkpoints>/backbone``, or the local checkpoint; both loaded by ``load_backbone``."""
+    from lapla.io import atomic_directory
+    from lapla.vla.backbone import SPEC, build_tiny, load_backbone, save_backbone
+    from lapla.vla.data import frame_images, read_rows
+    from lapla.vla.sequence import COMMAND_TEXT, instruction_text
+
+    spec = backbone_spec(params, dataset_digest)
+    if params.backbone.path:
+        model, tok = load_backbone(params.backbone.path)
+        return model, tok, Path(params.backbone.path), spec
+    directory = Path(params.checkpoints) / "backbone"
+    spec["hash"] = config_hash(spec)
+    saved = directory / SPEC
+    if not (saved.is_file() and json.loads(saved.read_text()).get("hash") == spec["hash"]):
+        rows = read_rows(data_root, "train", params.train.max_train_frames)
+        texts = [instruction_text(params.instruction, c, future_steps * dt) for c in range(len(COMMAND_TEXT))]
+        texts += [f" Question: {q} Answer: {a}" for r in rows for q, a in ((x["question"], x["answer"])
+                                                                             for x in r["vqa"])]
+        n = max(1, len(rows) // 128)
+        pixels = torch.cat([frame_images(r["images"], params.backbone.image_size) for r in rows[::n]])
+        model, tok = build_tiny(params.backbone, texts, pixels, log=log)
+        spec["vq_pretrain"] = getattr(model, "lapla_vq_stats", None)
+        with atomic_directory(directory) as tmp:
+            save_backbone(model, tok, tmp, spec)
+    model, tok = load_backbone(directory)
+    return model, tok, directory, json.loads(saved.read_text())
+
+
+def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(), log=print,
+            max_steps: int | None = None) -> dict:
+    """Train (or resume) and return everything export and reporting need."""
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    from lapla.prior.frozen import load_frozen
+    from lapla.vla.data import VLADataModule, encode_rows, read_rows
+
+    if params.train.threads:
+        torch.set_num_threads(params.train.threads)
+    strategy = strategy_for(params)  # refuse unsupported strategies before any compute
+    manifest = json.loads((Path(params.data) / "manifest.json").read_text())
+    digest = manifest.get("dataset_digest", "")
+    prior = load_frozen(prior_path)
+    config = run_config(params, layout, seed, prior.artifact_sha256, digest)
+    chash = config_hash(config)
+    ckpt_dir = Path(params.checkpoints)
+    resume = prepare_checkpoints(ckpt_dir, chash, log=log)
+    if resume is None:
+        log(f"finetune: training from scratch (config {chash})")
+    t0 = time.perf_counter()
+    backbone, tok, bdir, bspec = prepare_backbone(params, params.data, layout.history_steps, layout.future_steps,
+                                                  layout.dt, digest, log=log)
+    t_backbone = time.perf_counter() - t0
+    args = (backbone, params.backbone.image_size, layout.history_steps, layout.future_steps)
+    train_rows = read_rows(params.data, "train", params.train.max_train_frames)
+    val_rows = read_rows(params.data, "val", params.train.max_val_frames)
+    train_enc, val_enc = encode_rows(train_rows, *args), encode_rows(val_rows, *args)
+    del train_rows
+    model, module = build_module(params, layout, backbone, tok, prior, train_enc.visual_ids.shape[1], seed, config)
+    counts = model.parameter_counts()
+    log(f"finetune: {params.variant}: backbone {counts['backbone']:,} parameters (frozen), trainable "
+        f"{counts['trainable']:,} (LoRA {counts['lora']:,}); sequence {model.seq.to_dict()}")
+    dm = VLADataModule(train_enc, val_enc, tok, params, seed)
+    ckpt = ModelCheckpoint(dirpath=ckpt_dir, save_last=True, save_top_k=0, every_n_epochs=1,
+                           save_on_train_epoch_end=True, enable_version_counter=False)
+    trainer = L.Trainer(max_steps=max_steps or params.train.steps, accelerator="cpu", devices=params.devices,
+                        strategy=strategy, logger=logger or False, callbacks=[ckpt, *callbacks],
+                        deterministic=params.train.deterministic, check_val_every_n_epoch=params.train.val_every_epochs,
+                        num_sanity_val_steps=0, enable_model_summary=False, enable_progress_bar=False,
+                        log_every_n_steps=5, default_root_dir=str(ckpt_dir))
+    t1 = time.perf_counter()
+    trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume else None)
+    train_seconds = time.perf_counter() - t1
+    trainer.save_checkpoint(ckpt_dir / LAST)
+    return {"model": model, "module": module, "tokenizer": tok, "backbone_dir": bdir, "backbone_spec": bspec,
+            "prior_path": prior_path, "prior": prior, "config": config, "config_hash": chash,
+            "val_enc": val_enc, "val_rows": val_rows, "datamodule": dm, "counts": counts,
+            "train_seconds": train_seconds, "backbone_seconds": t_backbone, "resumed": resume is not None,
+            "global_step": trainer.global_step, "callback_metrics": {k: float(v) for k, v in
+                                                                      trainer.callback_metrics.items()}}
+
+
+def build_module(params, layout, backbone, tok, prior, n_visual: int, seed: int, config: dict | None = None):
+    """Seeded construction of the model (LoRA + heads) and its LightningModule."""
+    L.seed_everything(seed, workers=True, verbose=False)
+    if params.variant == "ar_tokens":
+        from lapla.vla.ar_tokens import ARTokensModel as cls
+    else:
+        from lapla.vla.model import LaPlaModel as cls
+    model = cls(backbone, tok, prior, params, layout.future_steps, layout.history_steps, n_visual, layout.dt)
+    if params.variant == "ar_tokens":
+        from lapla.vla.ar_tokens import ARModule as mcls
+    else:
+        mcls = VLAModule
+    return model, mcls(model, params, layout.dt, config)
