@@ -110,6 +110,58 @@ stages:
       - reports/freeze/mlflow_run.json:
           cache: false
 
+  finetune:
+    cmd: python pipeline/finetune.py
+    deps:
+      - pipeline/finetune.py
+      - src/lapla/vla
+      - src/lapla/prior/frozen.py
+      - src/lapla/prior/rvq_vae.py
+      - src/lapla/prior/kdisk.py
+      - src/lapla/data/shards.py
+      - src/lapla/config/__init__.py
+      - src/lapla/config/vla.py
+      - data/extract
+      - models/prior_frozen
+    params:
+      - base
+      - extract.layout
+      - freeze.output
+      - vla
+    outs:
+      - models/finetune:
+          persist: true
+      - models/planner
+    metrics:
+      - reports/finetune/metrics.json:
+          cache: false
+      - reports/finetune/mlflow_run.json:
+          cache: false
+
+  eval_open:
+    cmd: python pipeline/eval_open.py
+    deps:
+      - pipeline/eval_open.py
+      - src/lapla/eval
+      - src/lapla/config/__init__.py
+      - src/lapla/config/eval_open.py
+      - data/extract
+    params:
+      - base.seed
+      - extract.output
+      - eval_open
+    metrics:
+      - reports/eval_open/metrics.json:
+          cache: false
+      - reports/eval_open/mlflow_run.json:
+          cache: false
+    outs:
+      - reports/eval_open/table.md:
+          cache: false
+    plots:
+      - reports/eval_open/bev:
+          cache: false
+
 plots:
   - prior held-out ADE/FDE (m):
       x: step

@@ -78,3 +78,40 @@ freeze:
   output: models/prior_frozen
   registered_model: lapla-prior
   alias: candidate
+
+vla:                               # the LaPla VLA fine-tuning (finetune stage); see src/lapla/config/vla.py
+  variant: M3                      # M3 (LaPla) | M3_no_vqa | M2 (trainable decoder) | M1 (MLP head) | ar_tokens
+  data: data/extract
+  checkpoints: models/finetune     # persist: last.ckpt resumes a killed run when the config hash matches
+  output: models/planner
+  candidates: 20                   # N
+  deterministic: false             # N = 1, zero perturbation
+  select: medoid                   # medoid | mean | first: the candidate Planner.plan returns
+  smooth_l1_beta: 0.5
+  vqa_weight: 0.1                  # lambda
+  strategy: auto                   # auto (CPU; DDP over gloo when devices > 1) | ddp | deepspeed (not yet)
+  devices: 1
+  backbone:
+    path: null                     # a local Emu3 checkpoint (local_files_only); null = the embedded tiny Emu3
+    seed: 0
+    hidden_size: 64
+    num_layers: 2
+    image_size: 48
+    vq_pretrain_steps: 100
+  lora:
+    r: 8
+    alpha: 16.0
+  train:
+    steps: 240
+    batch_size: 8
+    lr: 0.002
+    lora_lr: 0.001
+    num_workers: 0
+    deterministic: true
+
+eval_open:                         # open-loop L2 / collision, ST-P3 and UniAD conventions
+  planner: null                    # models/planner once finetune exists; null scores the baselines only
+  baselines: [constant_velocity, ego_mlp]
+  ego_mlp: {hidden: 64, steps: 400, lr: 0.003}
+  plot_frames: 6
+  output: reports/eval_open

@@ -3,6 +3,7 @@
     lapla params check [--params params.yaml]
     lapla params profile configs/profiles/NAME.yaml   (overrides for `dvc exp run -S`)
     lapla prior reconstruct --prior PATH_OR_MODELS_URI --input traj.npy --output recon.npy
+    lapla eval metrics --input FILE.npz --output FILE.json   (see lapla.eval.metrics_cli)
 
 ``prior reconstruct`` reads ``[N, L, 3]`` poses (x, y, heading; metres, radians) in an ego frame,
 sampled every ``dt`` seconds of the prior (0.5 s by default: see the artifact's config.json), and
@@ -125,6 +126,12 @@ def _prior_reconstruct(args) -> int:
     return 0
 
 
+def _eval_metrics(args) -> int:
+    from lapla.eval.metrics_cli import run
+
+    return run(args.input, args.output)
+
+
 def _set_tracking(params_path: str) -> None:
     import os
 
@@ -161,6 +168,12 @@ def main(argv: list[str] | None = None) -> int:
     rec.add_argument("--output", required=True, help=".npy to write, same shape")
     rec.add_argument("--params", default="params.yaml", help="for base.tracking_uri when resolving models:/ URIs")
     rec.set_defaults(func=_prior_reconstruct)
+
+    ev = sub.add_parser("eval", help="evaluation").add_subparsers(dest="action", required=True)
+    metrics = ev.add_parser("metrics", help="open-loop L2/collision (ST-P3 and UniAD) for arrays of any planner")
+    metrics.add_argument("--input", required=True, help=".npz with pred_xy, gt_xy, gt_mask, occupancy [, candidates]")
+    metrics.add_argument("--output", required=True, help="JSON to write")
+    metrics.set_defaults(func=_eval_metrics)
 
     args = parser.parse_args(argv)
     return args.func(args)

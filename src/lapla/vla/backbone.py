@@ -117,8 +117,8 @@ def pretrain_image_tokenizer(vq, pixels: torch.Tensor, steps: int, batch: int, l
                     src = flat.detach()[torch.randint(len(flat), (len(dead),), generator=g)]
                     book[dead] = src + 0.01 * torch.randn(src.shape, generator=g)
             usage.zero_()
-        first = float(recon) if step == 0 else first
-        last = float(recon)
+        last = float(recon.detach())
+        first = last if step == 0 else first
     vq.eval()
     with torch.no_grad():
         _, _, idx, _ = _vq_forward(vq, pixels[: min(len(pixels), 256)])

@@ -298,3 +298,20 @@ def build_module(params, layout, backbone, tok, prior, n_visual: int, seed: int,
     else:
         mcls = VLAModule
     return model, mcls(model, params, layout.dt, config)
+
+
+def camera_check(result: dict, params, layout) -> dict:
+    """Val L2 of the trained model, and with every camera view blanked (black images): the plan
+    must change and get worse if the model uses its cameras."""
+    from lapla.vla.data import encode_rows
+
+    dm, model = result["datamodule"], result["model"]
+    res, pred = evaluate(model, dm.val_dataloader(), layout.dt)
+    blank = encode_rows(result["val_rows"], model.emu, params.backbone.image_size, layout.history_steps,
+                        layout.future_steps, blank=True)
+    dm_blank = type(dm)(dm.train_enc, blank, dm.tok, params, dm.seed)
+    res_b, pred_b = evaluate(model, dm_blank.val_dataloader(), layout.dt)
+    out = {f"val/{k}": v for k, v in res.items()}
+    out.update({f"val_blank/{k}": v for k, v in res_b.items()})
+    out["val_blank/plan_change_m"] = float(torch.linalg.norm(pred[..., :2] - pred_b[..., :2], dim=-1).mean())
+    return out

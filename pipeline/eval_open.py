@@ -1,0 +1,47 @@
+"""DVC stage `eval_open`: open-loop L2 and collision (ST-P3 and UniAD conventions) of the planner
+and the training-free baselines on the val split.
+
+Reads `base`, `extract.output`, `eval_open`; writes reports/eval_open/{metrics.json, table.md,
+bev/*.png, mlflow_run.json}.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from lapla.config import sections_or_exit
+
+
+def main() -> int:
+    base, extract, params = sections_or_exit("eval_open", "base", "extract", "eval_open")
+
+    import mlflow
+
+    from lapla.eval import open_loop, run_open
+    from lapla.io import atomic_file
+    from lapla.tracking import stage_run
+
+    out = Path(params.output)
+    with stage_run("eval_open", base, {"extract.output": extract.output, "eval_open": params.model_dump()}):
+        result = run_open.run(params, extract.output, base.seed)
+        metrics = {"samples": result["samples"], "source": result["source"], "planner": result["planner"],
+                   "by_command": result["by_command"], "rows": {}}
+        for label, r in result["rows"]:
+            metrics["rows"][label] = r
+            key = label.lower().replace(" ", "_").replace("(", "").replace(")", "").replace("=", "")
+            mlflow.log_metrics(open_loop.flatten_metrics(r, prefix=f"open_loop/{key}"))
+        with atomic_file(out / "metrics.json") as f:
+            json.dump(metrics, f, indent=1, sort_keys=True, default=float)
+        with atomic_file(out / "table.md") as f:
+            f.write(run_open.table(result))
+        paths = run_open.write_figures(result["figures"], out / "bev")
+        for path in [out / "metrics.json", out / "table.md", *paths]:
+            mlflow.log_artifact(str(path))
+    print((out / "table.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

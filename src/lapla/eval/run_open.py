@@ -1,0 +1,99 @@
+"""The eval_open stage's logic: score the planner and the baselines on the val split."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from lapla.data.schema import COMMANDS, Frame
+from lapla.data.shards import iter_frames, read_layout
+from lapla.eval import baselines, open_loop, plots, tables
+
+
+def arrays(frames: list[Frame]) -> dict:
+    occ = np.stack([f.occupancy for f in frames])  # (S, F, 2, G, G): vehicles, pedestrians
+    return {"gt_xy": np.stack([f.ego_future[:, :2] for f in frames]),
+            "gt_mask": np.stack([f.future_valid for f in frames]),
+            "occupancy": occ[:, :, 0].astype(np.uint8),  # UniAD / AutoVLA: vehicles only
+            "occupancy_stp3": (occ[:, :, 0] | occ[:, :, 1]).astype(np.uint8),  # ST-P3: vehicles + pedestrians
+            "command": np.array([f.command for f in frames])}
+
+
+def score(pred: np.ndarray, data: dict, candidates: np.ndarray | None = None) -> dict:
+    return open_loop.evaluate(pred, data["gt_xy"], data["gt_mask"], data["occupancy"], candidates,
+                              occupancy_stp3=data["occupancy_stp3"])
+
+
+def by_command(pred: np.ndarray, data: dict) -> dict:
+    out = {}
+    for c, name in enumerate(COMMANDS):
+        idx = np.flatnonzero(data["command"] == c)
+        if len(idx):
+            sub = {k: v[idx] for k, v in data.items() if k != "command"}
+            r = open_loop.evaluate(pred[idx], sub["gt_xy"], sub["gt_mask"], sub["occupancy"],
+                                   occupancy_stp3=sub["occupancy_stp3"])
+            out[name] = {"samples": int(len(idx)), "uniad_l2_avg": r["uniad"]["l2_avg"],
+                         "uniad_collision_avg": r["uniad"]["collision_avg"], "stp3_l2_avg": r["stp3"]["l2_avg"]}
+    return out
+
+
+def observation(frame: Frame) -> dict:
+    return {"images": frame.images, "ego_history": frame.ego_history, "history_valid": frame.history_valid,
+            "command": frame.command, "speed": frame.speed}
+
+
+def run(params, dataset_dir: str, seed: int) -> dict:
+    """Returns {"rows": [(label, result)], "by_command", "plots": [(label, frames, plans, cands)], ...}."""
+    layout = read_layout(dataset_dir)
+    val = list(iter_frames(dataset_dir, "val"))
+    if not val:
+        raise ValueError(f"{dataset_dir} has no val frames")
+    data = arrays(val)
+    f = layout.future_steps
+    predictions: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
+    if "constant_velocity" in params.baselines:
+        predictions["constant velocity"] = (np.stack([baselines.constant_velocity(fr, f) for fr in val]), None)
+    if "ego_mlp" in params.baselines:
+        train = list(iter_frames(dataset_dir, "train"))
+        mlp = baselines.fit_ego_mlp(train, f, params.ego_mlp.hidden, params.ego_mlp.steps, params.ego_mlp.lr, seed)
+        predictions["ego-status MLP"] = (baselines.predict_ego_mlp(mlp, val), None)
+    planner_info = {}
+    if params.planner:
+        from lapla.vla.planner import Planner
+
+        planner = Planner.load(params.planner)
+        outs = [planner.plan(observation(fr)) for fr in val]
+        variant = planner.params.variant
+        cands = np.stack([o["candidates"][..., :2] for o in outs])
+        predictions[f"LaPla {variant} (N=1 plan)"] = (np.stack([o["plan"][:, :2] for o in outs]), cands)
+        planner_info = {"variant": variant, "candidates": int(cands.shape[1])}
+    rows, commands, figures = [], {}, []
+    spread = np.linspace(0, len(val) - 1, min(params.plot_frames, len(val))).round().astype(int) if params.plot_frames else []
+    for label, (pred, cands) in predictions.items():
+        result = score(pred, data, cands)
+        rows.append((label, result))
+        if cands is not None and cands.shape[1] > 1:
+            rows.append((label.replace("N=1 plan", f"N={cands.shape[1]} oracle"), result["oracle"]))
+        commands[label] = by_command(pred, data)
+        figures.append((label, [val[i] for i in spread], [pred[i] for i in spread],
+                        [cands[i] if cands is not None else None for i in spread]))
+    return {"rows": rows, "by_command": commands, "figures": figures, "source": val[0].source,
+            "samples": len(val), "planner": planner_info}
+
+
+def write_figures(figures, directory: Path) -> list[Path]:
+    """One BEV PNG per planner in ``directory`` (replaced whole, atomically)."""
+    from lapla.io import atomic_directory
+
+    names = []
+    with atomic_directory(directory) as tmp:
+        for label, frames, plans, cands in figures:
+            name = label.split(" (")[0].replace(" ", "_").replace("'", "").lower() + ".png"
+            plots.bev_figure(frames, plans, cands, label, tmp / name)
+            names.append(name)
+    return [directory / n for n in names]
+
+
+def table(result: dict) -> str:
+    return tables.markdown(result["rows"], result["source"])

@@ -1,0 +1,117 @@
+"""The exported planner artifact and the :class:`Planner` that loads it.
+
+``models/planner/``::
+
+    config.json            typed vla params, dataset layout, sequence layout, config hash, the
+                           prior's artifact_sha256, the backbone spec, metrics
+    trained.safetensors    what was trained: LoRA adapters, queries, phi_hist, phi_fut,
+                           perturbations (M2: the decoder copy; ar_tokens: the new token rows)
+    prior/                 a copy of the frozen prior artifact (its manifest's sha256 is checked)
+    backbone/              the tiny backbone's weights + tokenizer (save_pretrained: its image
+                           tokenizer is pretrained, so config + seed alone would not reproduce it);
+                           with a real Emu3 checkpoint this folder is absent and config.json names
+                           the checkpoint path instead (the weights are never copied)
+
+``Planner.load(path).plan(observation)`` runs one forward pass and returns ``candidates``
+(N, T, 3) and ``plan`` (T, 3) (x, y, heading in the current ego frame). The plan is chosen by
+``vla.select``: ``medoid`` (default; the candidate with the smallest mean L2 distance to the other
+candidates, so the plan is itself a decoded, kinematically consistent candidate), ``mean``, or
+``first`` (candidate 0, the deterministic mode's only one). The oracle selector lives in evaluation.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from lapla.io import atomic_directory
+
+TRAINED, CONFIG = "trained.safetensors", "config.json"
+
+
+def export_planner(result: dict, params, layout, directory: str | Path, metrics: dict | None = None) -> dict:
+    from lapla.prior.frozen import resolve
+
+    model = result["model"]
+    with atomic_directory(directory) as tmp:
+        save_file(model.trainable_state_dict(), str(tmp / TRAINED))
+        spec = dict(result["backbone_spec"])
+        if spec.get("kind") == "tiny":
+            shutil.copytree(result["backbone_dir"], tmp / "backbone")
+        shutil.copytree(resolve(result["prior_path"]), tmp / "prior")
+        config = {"vla": params.model_dump(), "layout": json.loads(layout.to_json()), "sequence": model.seq.to_dict(),
+                  "n_visual": model.seq.n_visual, "config_hash": result["config_hash"],
+                  "prior_sha256": result["prior"].artifact_sha256, "backbone": spec, "metrics": metrics or {},
+                  "parameters": result["counts"], "extra": getattr(model, "export_extra", lambda: {})()}
+        (tmp / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True, default=str))
+    return config
+
+
+class Planner:
+    def __init__(self, model, params, layout, backbone, config: dict):
+        self.model, self.params, self.layout, self.backbone, self.config = model, params, layout, backbone, config
+
+    @classmethod
+    def load(cls, path: str | Path) -> Planner:
+        from lapla.config.vla import Params
+        from lapla.data.schema import Layout
+        from lapla.prior.frozen import load_frozen
+        from lapla.vla.backbone import load_backbone
+        from lapla.vla.module import build_module
+
+        path = Path(path)
+        config = json.loads((path / CONFIG).read_text())
+        params = Params.model_validate(config["vla"])
+        layout = Layout.from_json(json.dumps(config["layout"]))
+        bdir = path / "backbone" if config["backbone"].get("kind") == "tiny" else Path(config["backbone"]["path"])
+        backbone, tok = load_backbone(bdir)
+        prior = load_frozen(path / "prior")
+        if prior.artifact_sha256 != config["prior_sha256"]:
+            raise ValueError(f"{path}/prior: sha256 {prior.artifact_sha256} is not the planner's {config['prior_sha256']}")
+        if params.variant == "ar_tokens":
+            from lapla.vla.ar_tokens import set_codebook
+
+            set_codebook(np.asarray(config["extra"]["kdisk_codebook"], np.float32))
+        model, _ = build_module(params, layout, backbone, tok, prior, config["n_visual"], 0)
+        model.load_trainable(load_file(str(path / TRAINED)))
+        model.eval()
+        return cls(model, params, layout, backbone, config)
+
+    def batch(self, observation: dict, blank: bool = False) -> dict:
+        from lapla.data.schema import COMMANDS
+        from lapla.vla.backbone import visual_token_ids
+        from lapla.vla.data import frame_images
+        from lapla.vla.sequence import history_features
+
+        lay = self.layout
+        images = observation["images"]
+        want = (lay.history_frames + 1) * len(lay.cameras)
+        if len(images) != want:
+            raise ValueError(f"observation has {len(images)} images, the planner needs {want} "
+                             f"({lay.history_frames + 1} frames x {len(lay.cameras)} cameras, time-major)")
+        hist = np.asarray(observation["ego_history"], np.float32).reshape(lay.history_steps + 1, 3)
+        valid = np.asarray(observation.get("history_valid", np.ones(len(hist), bool)), bool)
+        cmd = observation["command"]
+        cmd = COMMANDS.index(cmd) if isinstance(cmd, str) else int(cmd)
+        ids = visual_token_ids(self.backbone, frame_images(images, self.params.backbone.image_size, blank))
+        return {"visual_ids": ids.view(1, -1), "hist_feat": torch.from_numpy(history_features(hist, valid))[None],
+                "command": torch.tensor([cmd])}
+
+    @torch.no_grad()
+    def plan(self, observation: dict) -> dict:
+        """One forward pass -> {"candidates": (N, T, 3), "plan": (T, 3)} numpy float32. The
+        observation: ``images`` ((H+1) x C encoded bytes or (H, W, 3) uint8 arrays, oldest frame
+        first, cameras in the layout's order), ``ego_history`` ((P+1, 3) poses, current last),
+        optional ``history_valid``, ``command`` (0/1/2 or left/straight/right); ``speed`` is
+        accepted and unused (the sequence carries no ego status)."""
+        from lapla.vla.heads import select
+
+        out = self.model(self.batch(observation))
+        cands = out["candidates"]
+        return {"candidates": cands[0].numpy().astype(np.float32),
+                "plan": select(cands, self.params.select)[0].numpy().astype(np.float32)}

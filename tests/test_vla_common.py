@@ -1,0 +1,71 @@
+"""Shared builders of the VLA tests: synthetic frames on disk, a tiny frozen prior, tiny vla params."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+TINY_VLA = {
+    "candidates": 4,
+    "vqa_max_tokens": 24,
+    "backbone": {"hidden_size": 32, "intermediate_size": 64, "num_layers": 2, "num_heads": 2, "text_vocab_size": 300,
+                 "image_size": 16, "vq_codebook_size": 32, "vq_levels": 3, "vq_pretrain_steps": 0},
+    "lora": {"r": 4, "alpha": 8.0},
+    "train": {"steps": 4, "batch_size": 4, "warmup_steps": 1, "lr": 0.01, "lora_lr": 0.01},
+}
+
+
+def write_dataset(root: Path, factory, n_train: int = 8, n_val: int = 4) -> Path:
+    from lapla.data.shards import FrameShardWriter, write_manifest
+
+    for split, n in (("train", n_train), ("val", n_val)):
+        w = FrameShardWriter(root / "frames" / split, factory.layout, shard_frames=64)
+        for i in range(n):
+            f = factory(scene=f"{split}0", step=i, split=split)
+            f.history_valid[:] = True
+            f.future_valid[:] = True
+            f.ego_history[-1] = 0.0
+            w.write(f)
+        w.flush()
+    write_manifest(root, {"frames": n_train + n_val})
+    return root
+
+
+def write_prior(root: Path) -> Path:
+    import torch
+
+    from lapla.prior.frozen import export_frozen, save_prior
+    from lapla.prior.rvq_vae import PriorConfig, ResidualVQVAE
+
+    torch.manual_seed(0)
+    model = ResidualVQVAE(PriorConfig(codebook_sizes=(8, 8), hidden_dim=16, latent_dim=4, kmeans_init=False))
+    save_prior(model, root / "prior")
+    export_frozen(root / "prior", root / "prior_frozen")
+    return root / "prior_frozen"
+
+
+def vla_params(tmp: Path, data: Path, **changes):
+    from lapla.config import validate_section
+
+    raw = {**TINY_VLA, "data": str(data), "checkpoints": str(tmp / "ckpt"), "output": str(tmp / "planner")}
+    for k, v in changes.items():
+        if isinstance(v, dict) and isinstance(raw.get(k), dict):
+            raw[k] = {**raw[k], **v}
+        else:
+            raw[k] = v
+    return validate_section("vla", raw)
+
+
+def random_batch(layout, n_visual_per_view: int, vocab_ids, b: int = 2, seed: int = 0):
+    import torch
+
+    g = np.random.default_rng(seed)
+    n_views = (layout.history_frames + 1) * len(layout.cameras)
+    return {
+        "visual_ids": torch.tensor(g.choice(vocab_ids, (b, n_views * n_visual_per_view))),
+        "hist_feat": torch.tensor(g.normal(size=(b, layout.history_steps, 3)), dtype=torch.float32),
+        "command": torch.tensor(g.integers(0, 3, b)),
+        "future": torch.tensor(g.normal(size=(b, layout.future_steps, 3)), dtype=torch.float32),
+        "future_valid": torch.ones(b, layout.future_steps, dtype=torch.bool),
+    }

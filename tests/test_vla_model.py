@@ -1,0 +1,192 @@
+"""The LaPla VLA model: trainable set, LoRA, causal ordering, BoN loss, backbone loading, params."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+from conftest import FrameFactory
+from test_vla_common import vla_params, write_dataset, write_prior
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    from lapla.data.schema import Layout
+    from lapla.prior.frozen import load_frozen
+    from lapla.vla.data import VLADataModule, encode_rows, read_rows
+    from lapla.vla.module import build_module, prepare_backbone
+
+    tmp = tmp_path_factory.mktemp("vla_model")
+    layout = Layout(cameras=("CAM_A", "CAM_B"), history_frames=1, history_steps=4, future_steps=6, dt=0.5,
+                    image_width=16, image_height=16)
+    data = write_dataset(tmp / "data", FrameFactory(layout))
+    prior_path = write_prior(tmp)
+    params = vla_params(tmp, data, backbone={"vq_pretrain_steps": 2, "vq_pretrain_batch": 2})
+    backbone, tok, bdir, spec = prepare_backbone(params, str(data), 4, 6, 0.5, "digest", log=lambda *a: None)
+    rows = read_rows(str(data), "train")
+    enc = encode_rows(rows, backbone, params.backbone.image_size, 4, 6)
+    prior = load_frozen(prior_path)
+    model, module = build_module(params, layout, backbone, tok, prior, enc.visual_ids.shape[1], 0)
+    dm = VLADataModule(enc, enc, tok, params, 0)
+    batch = next(iter(dm.train_dataloader()))
+    return dict(tmp=tmp, layout=layout, data=data, prior_path=prior_path, params=params, backbone=backbone, tok=tok,
+                bdir=bdir, prior=prior, model=model, module=module, batch=batch, enc=enc)
+
+
+EXPECTED_TRAINABLE = ("lora_A", "lora_B", "queries", "phi_hist.", "phi_fut.", "perturb.bases", "perturb.scales")
+
+
+def test_exact_trainable_set_gets_gradients(env):
+    model, batch = env["model"], env["batch"]
+    assert "vqa_ids" in batch and (batch["vqa_labels"] != -100).any()
+    model.zero_grad(set_to_none=True)
+    saved = {n: p.detach().clone() for n, p in model.named_parameters() if "lora_B" in n}
+    with torch.no_grad():  # B starts at zero, which zeroes A's gradient: move B off zero for this check
+        for n, p in model.named_parameters():
+            if "lora_B" in n:
+                p.normal_(0, 0.01)
+    loss = env["module"].losses(batch)["loss"]
+    loss.backward()
+    with torch.no_grad():
+        for n, p in model.named_parameters():
+            if n in saved:
+                p.copy_(saved[n])
+    trainable = model.trainable_names()
+    assert trainable, "nothing is trainable"
+    for name, p in model.named_parameters():
+        expected = any(k in name for k in EXPECTED_TRAINABLE)
+        assert p.requires_grad == expected, name
+        if expected:
+            assert p.grad is not None and p.grad.abs().sum() > 0, f"{name} got no gradient"
+        else:
+            assert p.grad is None, f"frozen {name} got a gradient"
+    lora = [n for n in trainable if "lora_" in n]
+    assert lora and all("text_model.layers." in n and ".self_attn." in n for n in lora), lora
+    assert not any("vqmodel" in n for n in trainable)
+    # 4 projections x 2 layers x (A, B)
+    assert len(lora) == 4 * env["params"].backbone.num_layers * 2
+    model.zero_grad(set_to_none=True)
+
+
+def test_lora_weights_change_after_one_step(env):
+    model, module = env["model"], env["module"]
+    opt = module.configure_optimizers()["optimizer"]
+    before = {n: p.detach().clone() for n, p in model.named_parameters() if "lora_B" in n}
+    frozen = {n: p.detach().clone() for n, p in model.named_parameters() if not p.requires_grad}
+    assert all(torch.all(v == 0) for v in before.values())  # peft initialises B at zero
+    opt.zero_grad()
+    module.losses(env["batch"])["loss"].backward()
+    opt.step()
+    after = dict(model.named_parameters())
+    assert all(not torch.equal(before[n], after[n]) for n in before)
+    assert all(torch.equal(frozen[n], after[n]) for n in frozen)
+
+
+def test_causal_ordering_vqa_leaves_plan_unchanged(env):
+    model, batch = env["model"], dict(env["batch"])
+    model.eval()
+    with torch.no_grad():
+        a = model(batch, with_vqa=True)
+        altered = dict(batch, vqa_ids=torch.randint(10, len(env["tok"]), batch["vqa_ids"].shape))
+        b = model(altered, with_vqa=True)
+        c = model(batch, with_vqa=False)
+        other = dict(batch, command=(batch["command"] + 1) % 3)
+        d = model(other, with_vqa=True)
+    assert torch.equal(a["candidates"], b["candidates"])
+    torch.testing.assert_close(a["candidates"], c["candidates"], atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(a["vqa_logits"], b["vqa_logits"])
+    assert not torch.allclose(a["candidates"], d["candidates"])  # the instruction is seen (precedes P)
+
+
+def test_candidates_shape_and_perturbation(env):
+    model, params = env["model"], env["params"]
+    with torch.no_grad():
+        out = model(env["batch"])
+    b = env["batch"]["future"].shape[0]
+    assert out["candidates"].shape == (b, params.candidates, 6, 3)
+    assert not torch.allclose(out["candidates"][:, 0], out["candidates"][:, 1])
+
+
+def test_bon_loss_picks_min_candidate():
+    import torch.nn.functional as F
+
+    from lapla.vla.heads import bon_loss
+
+    g = torch.Generator().manual_seed(0)
+    target = torch.randn(3, 6, 3, generator=g)
+    cands = target[:, None].repeat(1, 5, 1, 1) + torch.randn(3, 5, 6, 3, generator=g) * 2
+    cands[0, 3] = target[0] + 0.01
+    cands[1, 1] = target[1] - 0.02
+    valid = torch.ones(3, 6, dtype=torch.bool)
+    valid[2, 4:] = False
+    loss, idx = bon_loss(cands, target, valid, beta=0.5)
+    manual = []
+    for i in range(3):
+        v = valid[i]
+        per = [F.smooth_l1_loss(cands[i, n, v, :2], target[i, v, :2], beta=0.5) for n in range(5)]
+        manual.append(min(per))
+        assert idx[i] == int(torch.stack(per).argmin())
+    assert idx[0] == 3 and idx[1] == 1
+    torch.testing.assert_close(loss, torch.stack(manual).mean())
+
+
+def test_tiny_checkpoint_round_trip_local_files_only(env, tmp_path):
+    from lapla.vla.backbone import load_backbone, save_backbone
+
+    backbone, tok = env["backbone"], env["tok"]
+    # the backbone of the module fixture already came through load_backbone(saved dir); again:
+    save_backbone(backbone, tok, tmp_path / "b", {"kind": "tiny"})
+    loaded, tok2 = load_backbone(tmp_path / "b")
+    a = {k: v for k, v in backbone.state_dict().items() if "lora_" not in k}
+    a = {k.replace(".base_layer", ""): v for k, v in a.items()}
+    b = loaded.state_dict()
+    assert set(a) == set(b)
+    assert all(torch.equal(a[k], b[k]) for k in b)
+    assert tok2.get_vocab() == tok.get_vocab()
+    ids = torch.tensor([[tok.bos_token_id, 20, 30, 40]])
+    with torch.no_grad():
+        ha = loaded.model.text_model(input_ids=ids).last_hidden_state
+        hb = load_backbone(tmp_path / "b")[0].model.text_model(input_ids=ids).last_hidden_state
+    assert torch.equal(ha, hb)
+    with pytest.raises(OSError):
+        load_backbone(tmp_path / "no-such-checkpoint")  # never downloads
+
+
+def test_visual_tokens_are_backbone_vocabulary(env):
+    from lapla.vla.tokenizer import EOL
+
+    ids = env["enc"].visual_ids
+    vocab = env["tok"].get_vocab()
+    visual = {v for k, v in vocab.items() if k.startswith("<|visual token")}
+    eol = vocab[EOL]
+    assert set(ids.unique().tolist()) <= visual | {eol}
+    side = env["params"].backbone.image_size // 2 ** (env["params"].backbone.vq_levels - 1)
+    assert ids.shape[1] == 4 * side * (side + 1)
+
+
+def test_params_validation_names_key_and_value():
+    from lapla.config import ParamsError, validate_section
+
+    with pytest.raises(ParamsError, match=r"vla\.variant = 'M4'"):
+        validate_section("vla", {"variant": "M4"})
+    with pytest.raises(ParamsError, match=r"vla\.train\.batch_size = 0"):
+        validate_section("vla", {"train": {"batch_size": 0}})
+    with pytest.raises(ParamsError, match=r"vla\.backbone\.vq_base_channels = 48"):
+        validate_section("vla", {"backbone": {"vq_base_channels": 48}})
+    with pytest.raises(ParamsError, match=r"vla\.nope: unknown key"):
+        validate_section("vla", {"nope": 1})
+    from lapla.config import load_section
+
+    assert load_section("vla").variant == "M3"  # the repo's params.yaml validates
+
+
+def test_deepspeed_is_refused_clearly():
+    from lapla.config import validate_section
+    from lapla.vla.module import strategy_for
+
+    with pytest.raises(NotImplementedError, match="deepspeed.*not yet supported"):
+        strategy_for(validate_section("vla", {"strategy": "deepspeed"}))
