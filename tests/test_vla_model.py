@@ -135,22 +135,22 @@ def test_bon_loss_picks_min_candidate():
 
 
 def test_tiny_checkpoint_round_trip_local_files_only(env, tmp_path):
+    """The tiny backbone was saved with save_pretrained by prepare_backbone and loaded through the
+    "real checkpoint" path (from_pretrained, local_files_only=True); again, from a second folder."""
     from lapla.vla.backbone import load_backbone, save_backbone
 
-    backbone, tok = env["backbone"], env["tok"]
-    # the backbone of the module fixture already came through load_backbone(saved dir); again:
-    save_backbone(backbone, tok, tmp_path / "b", {"kind": "tiny"})
+    original, tok = load_backbone(env["bdir"])
+    assert (env["bdir"] / "config.json").is_file() and (env["bdir"] / "model.safetensors").is_file()
+    save_backbone(original, tok, tmp_path / "b", {"kind": "tiny"})
     loaded, tok2 = load_backbone(tmp_path / "b")
-    a = {k: v for k, v in backbone.state_dict().items() if "lora_" not in k}
-    a = {k.replace(".base_layer", ""): v for k, v in a.items()}
-    b = loaded.state_dict()
+    a, b = original.state_dict(), loaded.state_dict()
     assert set(a) == set(b)
     assert all(torch.equal(a[k], b[k]) for k in b)
     assert tok2.get_vocab() == tok.get_vocab()
     ids = torch.tensor([[tok.bos_token_id, 20, 30, 40]])
     with torch.no_grad():
-        ha = loaded.model.text_model(input_ids=ids).last_hidden_state
-        hb = load_backbone(tmp_path / "b")[0].model.text_model(input_ids=ids).last_hidden_state
+        ha = original.model.text_model(input_ids=ids).last_hidden_state
+        hb = loaded.model.text_model(input_ids=ids).last_hidden_state
     assert torch.equal(ha, hb)
     with pytest.raises(OSError):
         load_backbone(tmp_path / "no-such-checkpoint")  # never downloads

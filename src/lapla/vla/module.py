@@ -111,6 +111,16 @@ class VLAModule(L.LightningModule):
         sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
+    def on_train_epoch_start(self):
+        # the epoch's order follows trainer.current_epoch (Lightning's own sampler epoch is off by
+        # one after a resume from an end-of-epoch checkpoint)
+        from lapla.vla.data import EpochSampler
+
+        loader = self.trainer.train_dataloader
+        for s in (getattr(loader, "sampler", None), getattr(getattr(loader, "batch_sampler", None), "sampler", None)):
+            if isinstance(s, EpochSampler):
+                s.epoch = self.current_epoch
+
     # ------------------------------------------------------------------ checkpoints
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         keep = {f"model.{n}" for n in self.model.trainable_names()}
@@ -127,6 +137,24 @@ class VLAModule(L.LightningModule):
         super().train(mode)
         self.model.train(mode)  # keeps the frozen parts in eval mode
         return self
+
+
+class LastCheckpoint(L.Callback):
+    """Writes ``last.ckpt`` at every epoch end (atomically: a kill mid-write leaves the previous one)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    def save(self, trainer) -> None:
+        import os
+
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        trainer.save_checkpoint(tmp)
+        if trainer.is_global_zero:
+            os.replace(tmp, self.path)
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        self.save(trainer)
 
 
 def horizon_errors(candidates, future, valid, dt: float, how: str) -> torch.Tensor:
@@ -235,8 +263,6 @@ def prepare_backbone(params, data_root: str, history_steps: int, future_steps: i
 def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(), log=print,
             max_steps: int | None = None) -> dict:
     """Train (or resume) and return everything export and reporting need."""
-    from lightning.pytorch.callbacks import ModelCheckpoint
-
     from lapla.prior.frozen import load_frozen
     from lapla.vla.data import VLADataModule, encode_rows, read_rows
 
@@ -266,17 +292,16 @@ def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(
     log(f"finetune: {params.variant}: backbone {counts['backbone']:,} parameters (frozen), trainable "
         f"{counts['trainable']:,} (LoRA {counts['lora']:,}); sequence {model.seq.to_dict()}")
     dm = VLADataModule(train_enc, val_enc, tok, params, seed)
-    ckpt = ModelCheckpoint(dirpath=ckpt_dir, save_last=True, save_top_k=0, every_n_epochs=1,
-                           save_on_train_epoch_end=True, enable_version_counter=False)
+    ckpt = LastCheckpoint(ckpt_dir / LAST)
     trainer = L.Trainer(max_steps=max_steps or params.train.steps, accelerator="cpu", devices=params.devices,
                         strategy=strategy, logger=logger or False, callbacks=[ckpt, *callbacks],
                         deterministic=params.train.deterministic, check_val_every_n_epoch=params.train.val_every_epochs,
                         num_sanity_val_steps=0, enable_model_summary=False, enable_progress_bar=False,
-                        log_every_n_steps=5, default_root_dir=str(ckpt_dir))
+                        log_every_n_steps=5, default_root_dir=str(ckpt_dir), enable_checkpointing=False)
     t1 = time.perf_counter()
     trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume else None)
     train_seconds = time.perf_counter() - t1
-    trainer.save_checkpoint(ckpt_dir / LAST)
+    ckpt.save(trainer)
     return {"model": model, "module": module, "tokenizer": tok, "backbone_dir": bdir, "backbone_spec": bspec,
             "prior_path": prior_path, "prior": prior, "config": config, "config_hash": chash,
             "val_enc": val_enc, "val_rows": val_rows, "datamodule": dm, "counts": counts,

@@ -1,0 +1,135 @@
+"""Training the VLA: frozen prior untouched, checkpoints hold only trained tensors, resume equals an
+uninterrupted run, a changed config starts fresh, and the exported Planner plans."""
+
+from __future__ import annotations
+
+import os
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+from conftest import FrameFactory
+from test_vla_common import vla_params, write_dataset, write_prior
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+torch.set_num_threads(1)
+
+STEPS = 6  # 8 train frames, batch 4: 2 steps an epoch, 3 epochs
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    from lapla.data.schema import Layout
+
+    tmp = tmp_path_factory.mktemp("vla_train")
+    layout = Layout(cameras=("CAM_A", "CAM_B"), history_frames=1, history_steps=4, future_steps=6, dt=0.5,
+                    image_width=16, image_height=16)
+    data = write_dataset(tmp / "data", FrameFactory(layout))
+    return tmp, layout, data, write_prior(tmp)
+
+
+def _fit(setup, name, callbacks=(), log=None, **changes):
+    from lapla.vla.module import fit_vla
+
+    tmp, layout, data, prior = setup
+    params = vla_params(tmp / name, data, train={"steps": STEPS}, **changes)
+    messages = []
+    result = fit_vla(params, layout, str(prior), 0, callbacks=callbacks, log=messages.append)
+    return result, params, messages
+
+
+@pytest.fixture(scope="module")
+def trained(setup):
+    return _fit(setup, "a")
+
+
+class Kill(L.Callback):
+    """Simulates a killed run: dies in the middle of the second epoch (last.ckpt is epoch 1's)."""
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        if trainer.global_step == 3:
+            raise RuntimeError("simulated kill")
+
+
+def _state(result):
+    return result["model"].trainable_state_dict()
+
+
+def test_frozen_decoder_bitwise_unchanged(setup, trained):
+    from lapla.prior.frozen import load_frozen
+
+    result, _, _ = trained
+    fresh = load_frozen(setup[3]).state_dict()
+    after = result["prior"].state_dict()
+    assert set(fresh) == set(after)
+    for k in fresh:  # decoder, encoder, codebooks (EMA buffers) and feature scale, bitwise
+        assert torch.equal(fresh[k], after[k]), k
+    assert result["global_step"] == STEPS
+    assert any("f_dec" in k for k in fresh)
+
+
+def test_checkpoint_holds_only_trained_tensors(trained):
+    from lapla.vla.module import LAST
+
+    result, params, _ = trained
+    ckpt = torch.load(f"{params.checkpoints}/{LAST}", map_location="cpu", weights_only=False)
+    names = {f"model.{n}" for n in result["model"].trainable_names()}
+    assert set(ckpt["state_dict"]) == names
+    assert ckpt["lapla_config_hash"] == result["config_hash"]
+    assert ckpt["lapla_config"]["vla"]["variant"] == "M3"
+    assert ckpt["optimizer_states"]
+    trained_numel = sum(v.numel() for v in ckpt["state_dict"].values())
+    assert trained_numel == result["counts"]["trainable"] < result["counts"]["backbone"] / 4
+
+
+def test_resume_after_kill_equals_uninterrupted(setup, trained):
+    with pytest.raises(RuntimeError, match="simulated kill"):
+        _fit(setup, "b", callbacks=[Kill()])
+    resumed, _, messages = _fit(setup, "b")
+    assert any("resuming from" in m for m in messages), messages
+    assert resumed["resumed"] and resumed["global_step"] == STEPS
+    a, b = _state(trained[0]), _state(resumed)
+    assert set(a) == set(b)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=k)
+    # a changed config does not resume: it says so and starts fresh
+    again, _, messages = _fit(setup, "b", smooth_l1_beta=0.25)
+    assert any("starting fresh" in m for m in messages) and not again["resumed"]
+
+
+def test_planner_export_load_and_plan(setup, trained):
+    from lapla.data.shards import iter_frames
+    from lapla.vla.planner import Planner, export_planner
+
+    tmp, layout, data, _ = setup
+    result, params, _ = trained
+    export_planner(result, params, layout, params.output, {"x": 1.0})
+    planner = Planner.load(params.output)
+    frame = next(iter_frames(str(data), "val"))
+    obs = {"images": frame.images, "ego_history": frame.ego_history, "command": frame.command, "speed": 3.0}
+    out = planner.plan(obs)
+    assert out["candidates"].shape == (params.candidates, layout.future_steps, 3)
+    assert out["plan"].shape == (layout.future_steps, 3)
+    assert np.isfinite(out["candidates"]).all()
+    # the loaded planner reproduces the trained model's candidates
+    batch = planner.batch(obs)
+    with torch.no_grad():
+        ref = result["model"](batch)["candidates"][0].numpy()
+    np.testing.assert_allclose(out["candidates"], ref, atol=1e-5)
+    assert any(np.allclose(out["plan"], c) for c in out["candidates"])  # medoid: a real candidate
+    with pytest.raises(ValueError, match="images"):
+        planner.plan({**obs, "images": obs["images"][:1]})
+
+
+@pytest.mark.parametrize("variant", ["M1", "M2", "M3_no_vqa"])
+def test_variants_train(setup, variant):
+    result, params, _ = _fit(setup, variant, variant=variant, train={"steps": 2})
+    names = result["model"].trainable_names()
+    assert result["global_step"] == 2
+    if variant == "M1":
+        assert any(n.startswith("head.") for n in names) and result["model"].prior is None
+    if variant == "M2":
+        assert any(n.startswith("decoder.") for n in names)
+    if variant == "M3_no_vqa":
+        assert not params.uses_vqa
