@@ -145,7 +145,9 @@ stages:
       - src/lapla/eval
       - src/lapla/config/__init__.py
       - src/lapla/config/eval_open.py
+      - src/lapla/vla
       - data/extract
+      - models/planner
     params:
       - base.seed
       - extract.output

@@ -97,20 +97,20 @@ vla:                               # the LaPla VLA fine-tuning (finetune stage);
     hidden_size: 64
     num_layers: 2
     image_size: 48
-    vq_pretrain_steps: 100
+    vq_pretrain_steps: 60
   lora:
     r: 8
     alpha: 16.0
   train:
     steps: 240
     batch_size: 8
-    lr: 0.002
-    lora_lr: 0.001
+    lr: 0.005
+    lora_lr: 0.002
     num_workers: 0
     deterministic: true
 
 eval_open:                         # open-loop L2 / collision, ST-P3 and UniAD conventions
-  planner: null                    # models/planner once finetune exists; null scores the baselines only
+  planner: models/planner          # the finetune artifact; null scores the baselines only
   baselines: [constant_velocity, ego_mlp]
   ego_mlp: {hidden: 64, steps: 400, lr: 0.003}
   plot_frames: 6

@@ -33,7 +33,8 @@ def _fit(setup, name, callbacks=(), log=None, **changes):
     from lapla.vla.module import fit_vla
 
     tmp, layout, data, prior = setup
-    params = vla_params(tmp / name, data, train={"steps": STEPS}, **changes)
+    changes["train"] = {"steps": STEPS, **changes.get("train", {})}
+    params = vla_params(tmp / name, data, **changes)
     messages = []
     result = fit_vla(params, layout, str(prior), 0, callbacks=callbacks, log=messages.append)
     return result, params, messages

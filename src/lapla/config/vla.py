@@ -30,7 +30,7 @@ class BackboneParams(Section):
     vq_codebook_size: int = Field(256, ge=2, le=65536)
     vq_base_channels: int = Field(32, ge=32, le=512)  # a multiple of 32 (GroupNorm(32))
     vq_levels: int = Field(4, ge=1, le=8)  # spatial downsampling 2^(levels-1): 48 px -> 6x6 tokens
-    vq_pretrain_steps: NonNegInt = 100  # reconstruction steps of the tiny image tokenizer (0: random)
+    vq_pretrain_steps: NonNegInt = 60  # reconstruction steps of the tiny image tokenizer (0: random)
     vq_pretrain_batch: int = Field(8, ge=1, le=1024)
     vq_pretrain_lr: float = Field(2e-3, gt=0, le=1)
 
@@ -55,8 +55,8 @@ class LoraParams(Section):
 class TrainParams(Section):
     steps: PosInt = 240
     batch_size: int = Field(8, ge=1, le=4096)
-    lr: float = Field(2e-3, gt=0, le=1)  # heads, queries, perturbations
-    lora_lr: float = Field(1e-3, gt=0, le=1)
+    lr: float = Field(5e-3, gt=0, le=1)  # heads, queries, perturbations
+    lora_lr: float = Field(2e-3, gt=0, le=1)
     weight_decay: float = Field(0.0, ge=0, le=1)
     warmup_steps: NonNegInt = 20
     num_workers: NonNegInt = 0

@@ -189,7 +189,14 @@ def evaluate(model, loader, dt: float) -> tuple[dict, torch.Tensor]:
     return res, torch.cat(preds)
 
 
+def check_supported(params) -> None:
+    if params.variant == "ar_tokens":
+        raise NotImplementedError("vla.variant = 'ar_tokens' is not yet implemented (only its action tokenizer, "
+                                  "lapla.vla.ar_tokens, is); use M3, M3_no_vqa, M2 or M1")
+
+
 def strategy_for(params):
+    check_supported(params)
     if params.strategy == "deepspeed":
         raise NotImplementedError("vla.strategy = 'deepspeed' is not yet supported (a CPU DeepSpeed strategy is "
                                   "being written); use 'auto' or 'ddp'")
