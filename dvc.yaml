@@ -27,7 +27,12 @@ stages:
     cmd: python pipeline/prior.py
     deps:
       - pipeline/prior.py
-      - src/lapla/prior
+      - src/lapla/prior/rvq_vae.py
+      - src/lapla/prior/features.py
+      - src/lapla/prior/data.py
+      - src/lapla/prior/module.py
+      - src/lapla/prior/train.py
+      - src/lapla/prior/frozen.py
       - src/lapla/data/bev.py
       - src/lapla/config/__init__.py
       - src/lapla/config/prior.py
@@ -54,7 +59,12 @@ stages:
     cmd: python pipeline/quantizer.py ${item.method} ${item.size}
     deps:
       - pipeline/quantizer.py
-      - src/lapla/prior
+      - src/lapla/prior/rvq_vae.py
+      - src/lapla/prior/features.py
+      - src/lapla/prior/data.py
+      - src/lapla/prior/module.py
+      - src/lapla/prior/train.py
+      - src/lapla/prior/kdisk.py
       - src/lapla/data/bev.py
       - src/lapla/data/sources/bicycle.py
       - src/lapla/config/__init__.py

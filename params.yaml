@@ -89,7 +89,8 @@ vla:                               # the LaPla VLA fine-tuning (finetune stage);
   select: medoid                   # medoid | mean | first: the candidate Planner.plan returns
   smooth_l1_beta: 0.5
   vqa_weight: 0.1                  # lambda
-  strategy: auto                   # auto (CPU; DDP over gloo when devices > 1) | ddp | deepspeed (not yet)
+  strategy: auto                   # auto (CPU; DDP over gloo when devices > 1) | ddp | deepspeed (ZeRO on CPU/gloo or CUDA)
+  zero_stage: 2                    # deepspeed only: ZeRO stage 2 or 3
   devices: 1
   backbone:
     path: null                     # a local Emu3 checkpoint (local_files_only); null = the embedded tiny Emu3

@@ -20,7 +20,7 @@ def main() -> int:
         from lapla.vla.module import strategy_for
 
         strategy_for(params)
-    except (ParamsError, NotImplementedError) as e:  # bad params, ar_tokens, deepspeed
+    except (ParamsError, NotImplementedError) as e:  # bad params, or an unsupported combination
         print(f"finetune: {e}", file=sys.stderr)
         return 2
 

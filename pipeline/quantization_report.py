@@ -33,7 +33,9 @@ def main() -> int:
         ordering = report.ordering_holds(rows)
         note = ("Measured on the held-out windows of this pipeline's corpus (embedded simulator + bicycle "
                 "rollouts, or nuScenes when configured), every learned variant with the same training budget. "
-                f"Paper ordering Res-VQ+hist < Res-VQ < VQ < K-Disk (ADE) holds per size: {ordering}.")
+                "Does the paper's ordering (ADE) hold here, per size 0/1/2? "
+                + "; ".join(f"{claim}: {[ordering[s][claim] for s in sorted(ordering)]}"
+                            for claim in ("full_chain", "residual_beats_flat", "history_helps")) + ".")
         with atomic_file(out / "quantization.md") as f:
             f.write(report.markdown(rows, note))
         with atomic_file(out / "quantization.json") as f:

@@ -538,12 +538,17 @@ def test_table_rows_and_markdown_put_paper_numbers_beside_ours():
 
 
 def test_ordering_holds():
-    assert report.ordering_holds(report.table_rows(fake_results())) == {"size_0": True, "size_1": True, "size_2": True}
+    def chain(result):
+        return {size: claims["full_chain"] for size, claims in result.items()}
+
+    assert chain(report.ordering_holds(report.table_rows(fake_results()))) == {"size_0": True, "size_1": True, "size_2": True}
     swapped = fake_results(lambda m, i: {"kdisk": 0.4, "vq": 0.3, "resvq": 0.2, "resvq_hist": 0.1}[m]
                            if i != 1 else {"kdisk": 0.4, "vq": 0.3, "resvq": 0.1, "resvq_hist": 0.2}[m])
-    assert report.ordering_holds(report.table_rows(swapped)) == {"size_0": True, "size_1": False, "size_2": True}
+    result = report.ordering_holds(report.table_rows(swapped))
+    assert chain(result) == {"size_0": True, "size_1": False, "size_2": True}
+    assert result["size_1"] == {"full_chain": False, "residual_beats_flat": True, "history_helps": False}
     partial = [r for r in fake_results() if not (r["method"] == "vq" and r["size_index"] == 2)]
-    assert report.ordering_holds(report.table_rows(partial)) == {"size_0": True, "size_1": True}
+    assert chain(report.ordering_holds(report.table_rows(partial))) == {"size_0": True, "size_1": True}
 
 
 def test_spiral_figure_writes_a_png(tmp_path):

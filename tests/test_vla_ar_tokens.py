@@ -1,9 +1,21 @@
-"""The ar_tokens baseline's action tokenizer: K-Disk codebook -> new vocabulary tokens -> round trip."""
+"""The ar_tokens baseline: K-Disk action tokens in a resized vocabulary, cross-entropy training,
+greedy KV-cached decoding, and the exported Planner."""
 
 from __future__ import annotations
 
+import json
+import os
+
 import numpy as np
 import pytest
+import torch
+from conftest import FrameFactory
+from test_vla_common import vla_params, write_dataset, write_prior
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+torch.set_num_threads(1)
+
+NEW_ROWS = ("emu.model.text_model.embed_tokens.new_rows", "emu.lm_head.new_rows")
 
 
 def _futures(n=64, f=6, seed=0):
@@ -41,9 +53,157 @@ def test_ar_tokens_round_trip():
     assert err[:, 0].mean() < 1.0 and err.mean() < 5.0
 
 
-def test_ar_tokens_variant_refused_clearly():
+def test_ar_tokens_variant_is_supported():
     from lapla.config import validate_section
     from lapla.vla.module import check_supported
 
-    with pytest.raises(NotImplementedError, match="ar_tokens.*not yet implemented"):
-        check_supported(validate_section("vla", {"variant": "ar_tokens"}))
+    params = validate_section("vla", {"variant": "ar_tokens"})
+    check_supported(params)  # no longer refused
+    assert params.num_candidates == 1 and params.uses_vqa
+
+
+# ---------------------------------------------------------------------- a trained tiny ar_tokens
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    from lapla.data.schema import Layout
+    from lapla.vla.module import fit_vla
+
+    tmp = tmp_path_factory.mktemp("vla_ar")
+    layout = Layout(cameras=("CAM_A", "CAM_B"), history_frames=1, history_steps=4, future_steps=6, dt=0.5,
+                    image_width=16, image_height=16)
+    data = write_dataset(tmp / "data", FrameFactory(layout))
+    prior = write_prior(tmp)
+    params = vla_params(tmp, data, variant="ar_tokens", kdisk_size=16, train={"steps": 4})
+    result = fit_vla(params, layout, str(prior), 0, log=lambda *a: None)
+    batch = next(iter(result["datamodule"].train_dataloader()))
+    return dict(tmp=tmp, layout=layout, data=data, params=params, result=result, batch=batch)
+
+
+def _fresh(env):
+    """An untrained ar_tokens model + module on a freshly loaded backbone (the fixture's codebook)."""
+    from lapla.vla.ar_tokens import set_codebook
+    from lapla.vla.backbone import load_backbone
+    from lapla.vla.module import build_module
+
+    result = env["result"]
+    set_codebook(result["model"].codebook.numpy())
+    backbone, tok = load_backbone(result["backbone_dir"])
+    return build_module(env["params"], env["layout"], backbone, tok, result["prior"], result["model"].seq.n_visual, 0)
+
+
+def test_fit_trains_the_action_vocabulary(env):
+    result = env["result"]
+    model = result["model"]
+    assert result["global_step"] == 4
+    assert model.K == len(model.codebook) <= 16 and model.codebook.shape[1] == 3
+    assert model.action_ids == list(range(model.base_vocab, model.base_vocab + model.K))
+    emb = model.emu.get_input_embeddings()
+    assert emb.num_embeddings == model.base_vocab + model.K == len(model.tokenizer)
+    assert result["counts"]["action_rows"] == 2 * model.K * model.emu.config.text_config.hidden_size
+    assert "val/l2_1s" in result["callback_metrics"]  # validation decodes greedily
+
+
+def test_loss_decreases_on_a_tiny_batch(env):
+    model, module = _fresh(env)
+    batch = env["batch"]
+    assert "vqa_ids" in batch  # the VQA suffix as in M3
+    opt = module.configure_optimizers()["optimizer"]
+    for g in opt.param_groups:
+        g["lr"] = 0.02
+    losses = []
+    for _ in range(12):
+        res = module.losses(batch)
+        opt.zero_grad()
+        res["loss"].backward()
+        opt.step()
+        losses.append(res["loss_plan"].item())
+    assert "loss_vqa" in res
+    assert losses[-1] < 0.7 * losses[0], losses
+
+
+def test_new_rows_get_gradients_original_rows_do_not(env):
+    model, module = _fresh(env)
+    names = set(model.trainable_names())
+    assert set(NEW_ROWS) <= names
+    assert all("lora_" in n or n.startswith("phi_hist.") or n in NEW_ROWS for n in names), names
+    emb, head = model.emu.get_input_embeddings(), model.emu.lm_head
+    assert not emb.base.weight.requires_grad and not head.base.weight.requires_grad
+    base = {n: p.detach().clone() for n, p in model.named_parameters() if not p.requires_grad}
+    new = {n: p.detach().clone() for n, p in model.named_parameters() if n in NEW_ROWS}
+    opt = module.configure_optimizers()["optimizer"]
+    opt.zero_grad()
+    module.losses(env["batch"])["loss"].backward()
+    assert emb.base.weight.grad is None and head.base.weight.grad is None
+    assert emb.new_rows.grad is not None and emb.new_rows.grad.abs().sum() > 0
+    assert head.new_rows.grad is not None and (head.new_rows.grad.abs().sum(1) > 0).all()
+    # only the rows of the tokens in the batch's targets get an embedding gradient
+    used = torch.unique(model.action_targets(env["batch"])[0])
+    hit = emb.new_rows.grad.abs().sum(1) > 0
+    assert hit[used].all() and hit.sum() <= len(used)
+    opt.step()
+    after = dict(model.named_parameters())
+    assert all(torch.equal(base[n], after[n]) for n in base)  # the original vocabulary is bitwise unchanged
+    assert all(not torch.equal(new[n], after[n]) for n in new)
+    state = model.trainable_state_dict()
+    assert set(NEW_ROWS) <= set(state) and state[NEW_ROWS[0]].shape == (model.K, emb.embedding_dim)
+
+
+def test_kv_cached_greedy_equals_uncached(env):
+    model, batch = env["result"]["model"], env["batch"]
+    model.eval()
+    lengths = []
+    hook = model.text_model.register_forward_pre_hook(
+        lambda m, a, kw: lengths.append((kw.get("inputs_embeds") if kw.get("input_ids") is None
+                                         else kw["input_ids"]).shape[1]), with_kwargs=True)
+    try:
+        cached = model.generate(batch, use_cache=True)
+    finally:
+        hook.remove()
+    plain = model.generate(batch, use_cache=False)
+    qs, t = model.seq.query_start, model.T
+    assert lengths == [qs] + [1] * (t - 1)  # one prefill, then T-1 single-token steps on the cache
+    assert torch.equal(cached["codes"], plain["codes"])
+    torch.testing.assert_close(cached["logits"], plain["logits"], atol=1e-4, rtol=1e-4)
+    # teacher forcing on the greedy tokens gives the decoding's logits (same positions, same inputs)
+    from lapla.vla.ar_tokens import decode_codes
+
+    forced = dict(batch, future=torch.from_numpy(decode_codes(cached["codes"].numpy(),
+                                                              model.codebook.numpy())).float(),
+                  future_valid=torch.ones_like(batch["future_valid"]))
+    with torch.no_grad():
+        tf = model.teacher_forced(forced)
+    assert torch.equal(tf["action_codes"], cached["codes"])
+    torch.testing.assert_close(tf["action_logits"][..., model.base_vocab:], cached["logits"], atol=1e-4, rtol=1e-4)
+
+
+def test_planner_load_and_plan(env):
+    from safetensors.torch import load_file
+
+    from lapla.data.shards import iter_frames
+    from lapla.vla.ar_tokens import decode_codes
+    from lapla.vla.planner import CONFIG, TRAINED, Planner, export_planner
+
+    result, params, layout = env["result"], env["params"], env["layout"]
+    export_planner(result, params, layout, params.output, {"x": 1.0})
+    trained = load_file(f"{params.output}/{TRAINED}")
+    assert set(NEW_ROWS) <= set(trained)
+    config = json.loads((env["tmp"] / "planner" / CONFIG).read_text())
+    assert np.allclose(config["extra"]["kdisk_codebook"], result["model"].codebook.numpy())
+    planner = Planner.load(params.output)
+    for n in NEW_ROWS:
+        assert torch.equal(dict(planner.model.named_parameters())[n], trained[n])
+    frame = next(iter_frames(str(env["data"]), "val"))
+    obs = {"images": frame.images, "ego_history": frame.ego_history, "command": frame.command, "speed": 3.0}
+    out = planner.plan(obs)
+    assert out["candidates"].shape == (1, layout.future_steps, 3)
+    assert out["plan"].shape == (layout.future_steps, 3)
+    assert np.isfinite(out["candidates"]).all()
+    np.testing.assert_array_equal(out["plan"], out["candidates"][0])
+    batch = planner.batch(obs)
+    with torch.no_grad():
+        ref = result["model"](batch)
+    tokens = ref["tokens"][0].numpy()
+    assert set(tokens) <= set(result["model"].action_ids)
+    np.testing.assert_allclose(out["candidates"], ref["candidates"][0].numpy(), atol=1e-5)
+    codes = tokens - result["model"].base_vocab
+    np.testing.assert_allclose(out["plan"], decode_codes(codes[None], planner.model.codebook.numpy())[0], atol=1e-5)

@@ -182,11 +182,3 @@ def test_params_validation_names_key_and_value():
     from lapla.config import load_section
 
     assert load_section("vla").variant == "M3"  # the repo's params.yaml validates
-
-
-def test_deepspeed_is_refused_clearly():
-    from lapla.config import validate_section
-    from lapla.vla.module import strategy_for
-
-    with pytest.raises(NotImplementedError, match="deepspeed.*not yet supported"):
-        strategy_for(validate_section("vla", {"strategy": "deepspeed"}))

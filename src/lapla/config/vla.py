@@ -86,6 +86,7 @@ class Params(Section):
     hidden_mult: int = Field(2, ge=1, le=16)  # width of phi_hist / phi_fut / the M1 head, x hidden
     kdisk_size: int = Field(128, ge=2, le=65536)  # ar_tokens: action vocabulary
     strategy: Literal["auto", "ddp", "deepspeed"] = "auto"  # auto: CPU, DDP over gloo when devices > 1
+    zero_stage: Literal[2, 3] = 2  # deepspeed: ZeRO stage (on CPU: lapla.distributed.DeepSpeedCPUStrategy)
     devices: PosInt = 1
     backbone: BackboneParams = BackboneParams()
     lora: LoraParams = LoraParams()
@@ -97,4 +98,4 @@ class Params(Section):
 
     @property
     def uses_vqa(self) -> bool:
-        return self.variant in ("M3", "M2", "M1") and self.vqa_weight > 0
+        return self.variant in ("M3", "M2", "M1", "ar_tokens") and self.vqa_weight > 0

@@ -96,4 +96,11 @@ def write_figures(figures, directory: Path) -> list[Path]:
 
 
 def table(result: dict) -> str:
-    return tables.markdown(result["rows"], result["source"])
+    """The paper-layout table, then the per-command breakdown (UniAD convention, averages)."""
+    lines = ["", "Per command (UniAD L2 avg m / collision avg %, ST-P3 L2 avg m; samples):", "",
+             "| Model | " + " | ".join(COMMANDS) + " |", "|---|" + "---|" * len(COMMANDS)]
+    for label, per in result["by_command"].items():
+        cells = [f"{per[c]['uniad_l2_avg']:.2f} / {per[c]['uniad_collision_avg']:.2f}, {per[c]['stp3_l2_avg']:.2f}; "
+                 f"{per[c]['samples']}" if c in per else "-" for c in COMMANDS]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return tables.markdown(result["rows"], result["source"]) + "\n".join(lines) + "\n"

@@ -51,13 +51,19 @@ def markdown(rows: list[dict], note: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def ordering_holds(rows: list[dict]) -> dict[str, bool]:
-    """The paper's ordering, per size: Res-VQ+hist < Res-VQ < VQ < K-Disk in ADE."""
+def ordering_holds(rows: list[dict]) -> dict[str, dict[str, bool]]:
+    """The paper's ordering in ADE, per size: the whole chain Res-VQ+hist < Res-VQ < VQ < K-Disk,
+    and its two claims apart: residual beats flat (Res-VQ < VQ < K-Disk), history helps
+    (Res-VQ+hist < Res-VQ)."""
     out = {}
     for i in range(3):
         ade = {r["key"].rsplit("-", 1)[0]: r["ade"] for r in rows if r["key"].endswith(f"-{i}")}
         if len(ade) == 4:
-            out[f"size_{i}"] = ade["resvq_hist"] < ade["resvq"] < ade["vq"] < ade["kdisk"]
+            out[f"size_{i}"] = {
+                "full_chain": ade["resvq_hist"] < ade["resvq"] < ade["vq"] < ade["kdisk"],
+                "residual_beats_flat": ade["resvq"] < ade["vq"] < ade["kdisk"],
+                "history_helps": ade["resvq_hist"] < ade["resvq"],
+            }
     return out
 
 

@@ -1,31 +1,92 @@
-"""The AutoVLA-style baseline's action tokenizer: a K-Disk codebook of local motions
-(:func:`lapla.prior.kdisk.fit_kdisk` on the train split's local motions) whose entries become new
-tokens ``<|action_k|>`` of the backbone's vocabulary.
+"""The AutoVLA-style baseline (``vla.variant = ar_tokens``): the trajectory as discrete action tokens,
+decoded autoregressively, on the same backbone and inputs as LaPla.
 
-Done here: fitting the codebook, extending a tokenizer, and the trajectory <-> token-id round trip
-(:func:`encode_trajectory`, :func:`decode_tokens`). NOT done yet: the ``ar_tokens`` training variant
-(resized embeddings with trained new rows, cross-entropy, greedy KV-cache decoding); selecting it
-raises a clear error before any compute (:func:`lapla.vla.module.check_supported`).
+Action vocabulary. A K-Disk codebook of local motions (:func:`fit_codebook`, i.e.
+:func:`lapla.prior.kdisk.fit_kdisk` on the train split's valid per-step motions; fitted by
+:func:`fit_train_codebook` in ``fit_vla``, stored in the planner's ``config.json`` under
+``extra.kdisk_codebook`` and handed back by :func:`set_codebook` in ``Planner.load``). Its K
+entries become K new tokens ``<|action_k|>`` of the tokenizer, with ids ``V .. V+K-1`` right after
+the backbone's V embedding rows, and the backbone's token embedding and LM head are resized by K
+rows (:func:`install_action_vocabulary`): :class:`ExtendedEmbedding` and :class:`ExtendedLMHead`
+replace ``text_model.embed_tokens`` and ``lm_head``; the original table / head stay the frozen
+original modules (``.base``), the K new rows are separate trainable tensors (``.new_rows``), so
+the original rows can get no gradient and only K x d per table is trained and saved.
+
+Sequence. Exactly LaPla's X = [V, A, N, P, (Q)] with the T action tokens a_0..a_{T-1} of the
+ground-truth trajectory in place of the T queries P (teacher forcing). Token a_0 is predicted from
+the last real instruction token, a_t (t >= 1) from a_{t-1}; the loss is the cross-entropy over the
+whole resized vocabulary (V + K), ignoring steps whose motion is not valid. The VQA suffix is
+kept as in M3 (after the action tokens, loss on the answers, weight ``vqa_weight``, training only):
+it is the same LM head and fits as is.
+
+Decoding (:meth:`ARTokensModel.generate`): greedy over the K action tokens (the decoded token must
+be a codebook entry for :func:`lapla.prior.kdisk.decode`), T steps: one prefill over the context
+[V, A, N] with ``use_cache=True``, then T-1 single-token steps that feed the previous token's id
+through the backbone's (resized) embedding and reuse the backbone's own KV cache (``cache=`` in
+transformers 5, ``past_key_values=`` before). The tokens are chained from the current pose
+(0, 0, 0) by :func:`lapla.prior.kdisk.decode`: one candidate, (B, 1, T, 3).
+
+Trainable, and nothing else: the LoRA adapters, phi_hist, the K new embedding rows and the K new
+LM-head rows.
 """
 
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
+import torch
+import torch.nn.functional as F
+from peft import LoraConfig, inject_adapter_in_model
+from torch import nn
+from transformers.models.emu3.modeling_emu3 import Emu3TextModel
 
 from lapla.prior import kdisk
+from lapla.vla.heads import MLP
+from lapla.vla.model import LaPlaModel
+from lapla.vla.module import VLAModule
+from lapla.vla.sequence import IGNORE, SequenceLayout, instruction_table
 
 _CODEBOOK: np.ndarray | None = None
+RESERVED = "<|lapla_reserved_{:06d}|>"
 
 
 def action_token(k: int) -> str:
     return f"<|action_{k:04d}|>"
 
 
-def fit_codebook(future_poses: np.ndarray, size: int, seed: int = 0) -> np.ndarray:
-    """(M, F, 3) future poses in the current ego frame -> a (size, 3) K-Disk codebook of the local
-    motions of the chains (0, 0, 0) -> p_1 -> ... -> p_F."""
+# ---------------------------------------------------------------------- the codebook
+def step_valid(future_valid: np.ndarray) -> np.ndarray:
+    """(..., F) pose validity -> (..., F) validity of each step's motion (both its poses valid; the
+    current pose, the chain's start, always is)."""
+    v = np.asarray(future_valid, bool)
+    prev = np.concatenate([np.ones((*v.shape[:-1], 1), bool), v[..., :-1]], axis=-1)
+    return v & prev
+
+
+def fit_codebook(future_poses: np.ndarray, size: int, seed: int = 0, valid: np.ndarray | None = None) -> np.ndarray:
+    """(M, F, 3) future poses in the current ego frame -> a (<= size, 3) K-Disk codebook of the local
+    motions of the chains (0, 0, 0) -> p_1 -> ... -> p_F (only the valid steps, when ``valid``
+    (M, F) is given). Fewer than ``size`` entries when there are fewer distinct motions."""
     chains = np.concatenate([np.zeros((len(future_poses), 1, 3)), future_poses], axis=1).astype(np.float64)
-    return kdisk.fit_kdisk(kdisk.local_motions(chains).reshape(-1, 3), size, seed=seed)
+    motions = kdisk.local_motions(chains)
+    if valid is not None and step_valid(valid).any():
+        motions = motions[step_valid(valid)]
+    return kdisk.fit_kdisk(motions.reshape(-1, 3), size, seed=seed)
+
+
+def fit_train_codebook(train_enc, size: int, seed: int) -> np.ndarray:
+    """The codebook of the train split's encoded frames (``lapla.vla.data.Encoded``), made current
+    for the next :class:`ARTokensModel`."""
+    codebook = fit_codebook(train_enc.future.numpy(), size, seed=seed, valid=train_enc.future_valid.numpy())
+    set_codebook(codebook)
+    return codebook
+
+
+def set_codebook(codebook: np.ndarray) -> None:
+    """The codebook the next :class:`ARTokensModel` is built with (``build_module`` has no data)."""
+    global _CODEBOOK
+    _CODEBOOK = np.asarray(codebook, np.float32)
 
 
 def add_action_tokens(tokenizer, size: int) -> list[int]:
@@ -36,18 +97,271 @@ def add_action_tokens(tokenizer, size: int) -> list[int]:
 
 def encode_trajectory(future_poses: np.ndarray, codebook: np.ndarray, token_ids: list[int]) -> np.ndarray:
     """(..., F, 3) future poses -> (..., F) backbone token ids of their nearest local motions."""
+    return np.asarray(token_ids)[encode_codes(future_poses, codebook)]
+
+
+def encode_codes(future_poses: np.ndarray, codebook: np.ndarray) -> np.ndarray:
+    """(..., F, 3) future poses -> (..., F) codebook indices of their nearest local motions."""
     lead = np.zeros((*future_poses.shape[:-2], 1, 3))
     chains = np.concatenate([lead, future_poses], axis=-2).astype(np.float64)
-    return np.asarray(token_ids)[kdisk.tokenize(kdisk.local_motions(chains), codebook)]
+    return kdisk.tokenize(kdisk.local_motions(chains), np.asarray(codebook, np.float64))
 
 
 def decode_tokens(ids: np.ndarray, codebook: np.ndarray, token_ids: list[int]) -> np.ndarray:
     """(..., F) backbone token ids -> (..., F, 3) poses chained from the current pose (0, 0, 0)."""
     lookup = {t: k for k, t in enumerate(token_ids)}
     codes = np.vectorize(lookup.__getitem__)(np.asarray(ids))
-    return kdisk.decode(codes, codebook, np.zeros((*codes.shape[:-1], 3)))
+    return decode_codes(codes, codebook)
 
 
-def set_codebook(codebook: np.ndarray) -> None:
-    global _CODEBOOK
-    _CODEBOOK = codebook
+def decode_codes(codes: np.ndarray, codebook: np.ndarray) -> np.ndarray:
+    """(..., F) codebook indices -> (..., F, 3) poses chained from the current pose (0, 0, 0)."""
+    codes = np.asarray(codes)
+    return kdisk.decode(codes, np.asarray(codebook, np.float64), np.zeros((*codes.shape[:-1], 3)))
+
+
+# ---------------------------------------------------------------------- the resized vocabulary
+class ExtendedEmbedding(nn.Module):
+    """The token embedding resized by K rows: ids < V read the frozen original table (``base``),
+    ids V..V+K-1 the trainable ``new_rows`` (K, d)."""
+
+    def __init__(self, base: nn.Embedding, new_rows: torch.Tensor):
+        super().__init__()
+        self.base = base
+        self.base_rows = base.num_embeddings
+        self.new_rows = nn.Parameter(new_rows)
+
+    @property
+    def num_embeddings(self) -> int:
+        return self.base_rows + len(self.new_rows)
+
+    @property
+    def embedding_dim(self) -> int:
+        return self.base.embedding_dim
+
+    def forward(self, ids: torch.Tensor) -> torch.Tensor:
+        new = ids >= self.base_rows
+        old = self.base(ids.masked_fill(new, 0))
+        extra = F.embedding((ids - self.base_rows).clamp(min=0), self.new_rows).to(old.dtype)
+        return torch.where(new[..., None], extra, old)
+
+
+class ExtendedLMHead(nn.Module):
+    """The LM head resized by K rows: logits over V + K, the first V from the frozen ``base``."""
+
+    def __init__(self, base: nn.Linear, new_rows: torch.Tensor):
+        super().__init__()
+        self.base = base
+        self.new_rows = nn.Parameter(new_rows)
+
+    def new(self, h: torch.Tensor) -> torch.Tensor:
+        """The K action-token logits only."""
+        return F.linear(h, self.new_rows.to(h.dtype))
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.base(h), self.new(h)], dim=-1)
+
+
+def _new_rows(weight: torch.Tensor, k: int, g: torch.Generator) -> torch.Tensor:
+    """K rows drawn from a diagonal Gaussian fitted to the existing rows (same scale as them)."""
+    w = weight.detach().float()
+    rows = w.mean(0) + w.std(0) * torch.randn(k, w.shape[1], generator=g)
+    return rows.to(weight.dtype)
+
+
+def install_action_vocabulary(backbone, tokenizer, k: int, seed: int) -> list[int]:
+    """Adds K action tokens to ``tokenizer`` (ids V..V+K-1, V the embedding's rows; reserved filler
+    tokens first when the tokenizer is shorter than the embedding) and resizes the backbone's
+    embedding and LM head by K trainable rows. Returns the action token ids."""
+    emb = backbone.get_input_embeddings()
+    if isinstance(emb, ExtendedEmbedding):
+        raise ValueError("the backbone already has action tokens: build ar_tokens on a freshly loaded backbone")
+    v = emb.num_embeddings
+    if action_token(0) not in tokenizer.get_vocab() and len(tokenizer) < v:
+        tokenizer.add_tokens([RESERVED.format(i) for i in range(v - len(tokenizer))], special_tokens=True)
+    ids = add_action_tokens(tokenizer, k)
+    if ids != list(range(v, v + k)):
+        raise ValueError(f"action token ids {ids[0]}..{ids[-1]} do not follow the backbone's {v} embedding rows "
+                         f"(tokenizer of {len(tokenizer)} tokens)")
+    g = torch.Generator().manual_seed(seed)
+    head = backbone.lm_head
+    backbone.set_input_embeddings(ExtendedEmbedding(emb, _new_rows(emb.weight, k, g)))
+    backbone.lm_head = ExtendedLMHead(head, _new_rows(head.weight, k, g))
+    backbone.config.text_config.vocab_size = v + k
+    backbone.model.text_model.vocab_size = v + k
+    return ids
+
+
+# transformers 5 renamed the forward's ``past_key_values`` to ``cache`` (the old name warns until 5.40)
+_CACHE_KW = "cache" if "cache" in inspect.signature(Emu3TextModel.forward).parameters else "past_key_values"
+
+
+def _cache_of(output):
+    return getattr(output, "cache", None) or getattr(output, "past_key_values", None)
+
+
+# ---------------------------------------------------------------------- the model
+class ARTokensModel(LaPlaModel):
+    """LaPla's backbone, LoRA, phi_hist and sequence, with action tokens in place of the queries.
+
+    Shares :class:`LaPlaModel`'s helpers (embed, history_latents, train, trainable_*), not its
+    heads: ``__init__`` builds only what this variant has."""
+
+    def __init__(self, backbone, tokenizer, prior, params, future_steps: int, history_steps: int, n_visual: int,
+                 dt: float, codebook: np.ndarray | None = None):
+        nn.Module.__init__(self)
+        codebook = _CODEBOOK if codebook is None else codebook
+        if codebook is None:
+            raise ValueError("ar_tokens needs its K-Disk codebook: fit_vla fits it on the train split "
+                             "(fit_train_codebook), Planner.load reads it from the artifact (set_codebook)")
+        self.params, self.variant = params, params.variant
+        self.T, self.P = future_steps, history_steps
+        for p in backbone.parameters():
+            p.requires_grad_(False)
+        lora = LoraConfig(r=params.lora.r, lora_alpha=params.lora.alpha, lora_dropout=params.lora.dropout,
+                          target_modules=params.lora.target_modules, bias="none")
+        self.emu = inject_adapter_in_model(lora, backbone)
+        self.tokenizer = tokenizer
+        d = backbone.config.text_config.hidden_size
+        self.prior = prior
+        for p in prior.parameters():
+            p.requires_grad_(False)
+        self.phi_hist = MLP(prior.config.latent_dim, d * params.hidden_mult, d)  # as LaPla's (same seed, same init)
+        self.register_buffer("codebook", torch.as_tensor(np.asarray(codebook, np.float32)), persistent=False)
+        self.action_ids = install_action_vocabulary(self.emu, tokenizer, len(codebook), params.backbone.seed + 3)
+        self.base_vocab = self.action_ids[0]
+        table, mask = instruction_table(tokenizer, params.instruction, future_steps * dt)
+        self.register_buffer("instr_table", table, persistent=False)
+        self.register_buffer("instr_mask", mask, persistent=False)
+        self.seq = SequenceLayout(n_visual, history_steps, table.shape[1], future_steps, params.vqa_max_tokens)
+
+    @property
+    def K(self) -> int:
+        return len(self.action_ids)
+
+    # ------------------------------------------------------------------ pieces
+    def context(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Embeddings and mask of [V, A, N] (B, query_start, d), and per sample the position of
+        the last real instruction token (the one that predicts a_0)."""
+        vis = self.embed(batch["visual_ids"])
+        b = vis.shape[0]
+        hist = self.phi_hist(self.history_latents(batch["hist_feat"])).to(vis.dtype)
+        cmd = batch["command"].long()
+        instr = self.embed(self.instr_table[cmd])
+        imask = self.instr_mask[cmd]
+        ones = torch.ones(b, vis.shape[1] + hist.shape[1], dtype=torch.long, device=vis.device)
+        last = vis.shape[1] + hist.shape[1] + imask.sum(1) - 1
+        return torch.cat([vis, hist, instr], dim=1), torch.cat([ones, imask], dim=1), last
+
+    def action_targets(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Codebook indices (B, T) of the ground-truth future and the validity of each step."""
+        fut = batch["future"].detach().cpu().double().numpy()
+        codes = torch.from_numpy(encode_codes(fut, self.codebook.cpu().numpy())).to(batch["future"].device)
+        ok = torch.from_numpy(step_valid(batch["future_valid"].cpu().numpy())).to(codes.device)
+        return codes, ok
+
+    def action_logits(self, h: torch.Tensor) -> torch.Tensor:
+        """(..., d) states -> (..., K) logits of the action tokens (the constrained vocabulary)."""
+        return self.emu.lm_head.new(h)
+
+    def decode_codes(self, codes: torch.Tensor) -> torch.Tensor:
+        """(B, T) codebook indices -> (B, 1, T, 3) waypoints chained from the current pose."""
+        poses = decode_codes(codes.cpu().numpy(), self.codebook.cpu().numpy())
+        return torch.from_numpy(poses).float().to(codes.device)[:, None]
+
+    # ------------------------------------------------------------------ training
+    def teacher_forced(self, batch: dict, with_vqa: bool = False) -> dict:
+        """Logits (B, T, V+K) at the positions that predict a_0..a_{T-1}, their labels (IGNORE at
+        invalid steps) and, with the VQA suffix, its logits."""
+        emb, mask, last = self.context(batch)
+        b = emb.shape[0]
+        codes, ok = self.action_targets(batch)
+        ids = codes + self.base_vocab
+        emb = torch.cat([emb, self.embed(ids)], dim=1)
+        mask = torch.cat([mask, torch.ones_like(ids)], dim=1)
+        use_vqa = with_vqa and "vqa_ids" in batch and batch["vqa_ids"].shape[1] > 0
+        if use_vqa:
+            emb = torch.cat([emb, self.embed(batch["vqa_ids"])], dim=1)
+            mask = torch.cat([mask, batch["vqa_mask"]], dim=1)
+        h = self.text_model(inputs_embeds=emb, attention_mask=mask, use_cache=False).last_hidden_state
+        qs = self.seq.query_start
+        steps = qs + torch.arange(self.T - 1, device=h.device)
+        pos = torch.cat([last[:, None], steps[None].expand(b, -1)], dim=1)  # B T
+        hp = h.gather(1, pos[..., None].expand(-1, -1, h.shape[-1]))
+        out = {"action_logits": self.emu.lm_head(hp), "action_labels": ids.masked_fill(~ok, IGNORE),
+               "action_codes": codes}
+        if use_vqa:
+            start = self.seq.prefix_length - 1  # the last action token predicts the first VQA token
+            out["vqa_logits"] = self.emu.lm_head(h[:, start : start + batch["vqa_ids"].shape[1]])
+        return out
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def generate(self, batch: dict, use_cache: bool = True) -> dict:
+        """Greedy decoding of T action tokens -> {"codes": (B, T), "logits": (B, T, K)}.
+
+        ``use_cache``: one prefill over the context, then T-1 single-token steps on the KV cache;
+        without it every step re-runs the whole sequence (the reference)."""
+        emb, mask, last = self.context(batch)
+        b = emb.shape[0]
+        rows = torch.arange(b, device=emb.device)
+        tm = self.text_model
+        if use_cache:
+            out = tm(inputs_embeds=emb, attention_mask=mask, use_cache=True)
+            cache = _cache_of(out)
+        else:
+            out = tm(inputs_embeds=emb, attention_mask=mask, use_cache=False)
+        h = out.last_hidden_state[rows, last]
+        codes, logits = [], []
+        for t in range(self.T):
+            if t:
+                ids = (codes[-1] + self.base_vocab)[:, None]
+                mask = torch.cat([mask, torch.ones_like(ids)], dim=1)
+                if use_cache:
+                    out = tm(input_ids=ids, attention_mask=mask, use_cache=True, **{_CACHE_KW: cache})
+                    cache = _cache_of(out)
+                else:
+                    emb = torch.cat([emb, self.embed(ids)], dim=1)
+                    out = tm(inputs_embeds=emb, attention_mask=mask, use_cache=False)
+                h = out.last_hidden_state[:, -1]
+            step = self.action_logits(h).float()
+            logits.append(step)
+            codes.append(step.argmax(-1))
+        return {"codes": torch.stack(codes, 1), "logits": torch.stack(logits, 1)}
+
+    def forward(self, batch: dict, with_vqa: bool = False) -> dict:
+        """Greedy KV-cached decoding -> {"candidates": (B, 1, T, 3), "tokens": (B, T) token ids}."""
+        codes = self.generate(batch)["codes"]
+        return {"candidates": self.decode_codes(codes), "tokens": codes + self.base_vocab}
+
+    # ------------------------------------------------------------------ state
+    def parameter_counts(self) -> dict[str, int]:
+        named = list(self.emu.named_parameters())
+        return {"backbone": sum(p.numel() for n, p in named if "lora_" not in n and "new_rows" not in n),
+                "trainable": sum(p.numel() for p in self.parameters() if p.requires_grad),
+                "lora": sum(p.numel() for n, p in named if "lora_" in n),
+                "action_rows": sum(p.numel() for n, p in named if "new_rows" in n)}
+
+    def export_extra(self) -> dict:
+        return {"kdisk_codebook": self.codebook.cpu().tolist(), "action_token_ids": list(self.action_ids),
+                "base_vocab": self.base_vocab}
+
+
+class ARModule(VLAModule):
+    """Cross-entropy on the action tokens (+ ``vqa_weight`` x the VQA answers' cross-entropy);
+    validation decodes greedily (the inherited ``validation_step`` calls the model's forward)."""
+
+    def losses(self, batch: dict) -> dict:
+        out = self.model.teacher_forced(batch, with_vqa=self.params.uses_vqa)
+        logits, labels = out["action_logits"], out["action_labels"]
+        ce = F.cross_entropy(logits.flatten(0, 1).float(), labels.flatten(), ignore_index=IGNORE)
+        res = {"loss_plan": ce, "loss": ce}
+        with torch.no_grad():
+            keep = labels != IGNORE
+            res["token_accuracy"] = (logits.argmax(-1)[keep] == labels[keep]).float().mean()
+        if "vqa_logits" in out:
+            vqa = F.cross_entropy(out["vqa_logits"].flatten(0, 1).float(), batch["vqa_labels"].flatten(),
+                                  ignore_index=IGNORE)
+            res["loss_vqa"] = vqa
+            res["loss"] = ce + self.params.vqa_weight * vqa
+        return res

@@ -190,16 +190,20 @@ def evaluate(model, loader, dt: float) -> tuple[dict, torch.Tensor]:
 
 
 def check_supported(params) -> None:
-    if params.variant == "ar_tokens":
-        raise NotImplementedError("vla.variant = 'ar_tokens' is not yet implemented (only its action tokenizer, "
-                                  "lapla.vla.ar_tokens, is); use M3, M3_no_vqa, M2 or M1")
+    """Every variant (M3, M3_no_vqa, M2, M1, ar_tokens) is implemented; kept as the hook that
+    refuses an unsupported variant before any compute."""
 
 
-def strategy_for(params):
+def strategy_for(params, accelerator: str = "cpu"):
     check_supported(params)
-    if params.strategy == "deepspeed":
-        raise NotImplementedError("vla.strategy = 'deepspeed' is not yet supported (a CPU DeepSpeed strategy is "
-                                  "being written); use 'auto' or 'ddp'")
+    if params.strategy == "deepspeed":  # ZeRO-2/3: Lightning's own strategy on CUDA, lapla's gloo one on CPU
+        if accelerator == "cuda":
+            from lightning.pytorch.strategies import DeepSpeedStrategy
+
+            return DeepSpeedStrategy(stage=params.zero_stage)
+        from lapla.distributed import DeepSpeedCPUStrategy
+
+        return DeepSpeedCPUStrategy(stage=params.zero_stage)
     if params.devices > 1 or params.strategy == "ddp":
         from lightning.pytorch.strategies import DDPStrategy
 
@@ -294,6 +298,10 @@ def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(
     val_rows = read_rows(params.data, "val", params.train.max_val_frames)
     train_enc, val_enc = encode_rows(train_rows, *args), encode_rows(val_rows, *args)
     del train_rows
+    if params.variant == "ar_tokens":  # the action vocabulary: K-Disk on the train split's local motions
+        from lapla.vla.ar_tokens import fit_train_codebook
+
+        fit_train_codebook(train_enc, params.kdisk_size, seed)
     model, module = build_module(params, layout, backbone, tok, prior, train_enc.visual_ids.shape[1], seed, config)
     counts = model.parameter_counts()
     log(f"finetune: {params.variant}: backbone {counts['backbone']:,} parameters (frozen), trainable "

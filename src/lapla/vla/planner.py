@@ -12,8 +12,9 @@
                            with a real Emu3 checkpoint this folder is absent and config.json names
                            the checkpoint path instead (the weights are never copied)
 
-``Planner.load(path).plan(observation)`` runs one forward pass and returns ``candidates``
-(N, T, 3) and ``plan`` (T, 3) (x, y, heading in the current ego frame). The plan is chosen by
+``Planner.load(path).plan(observation)`` runs one forward pass (``ar_tokens``: greedy decoding,
+one prefill + T-1 KV-cached steps, N = 1) and returns ``candidates`` (N, T, 3) and ``plan`` (T, 3)
+(x, y, heading in the current ego frame). The plan is chosen by
 ``vla.select``: ``medoid`` (default; the candidate with the smallest mean L2 distance to the other
 candidates, so the plan is itself a decoded, kinematically consistent candidate), ``mean``, or
 ``first`` (candidate 0, the deterministic mode's only one). The oracle selector lives in evaluation.
@@ -104,9 +105,10 @@ class Planner:
 
     @torch.no_grad()
     def plan(self, observation: dict) -> dict:
-        """One forward pass -> {"candidates": (N, T, 3), "plan": (T, 3)} numpy float32. The
-        observation: ``images`` ((H+1) x C encoded bytes or (H, W, 3) uint8 arrays, oldest frame
-        first, cameras in the layout's order), ``ego_history`` ((P+1, 3) poses, current last),
+        """One forward pass (ar_tokens: T decoding steps) -> {"candidates": (N, T, 3), "plan": (T, 3)}
+        numpy float32. The observation: ``images`` ((H+1) x C encoded bytes or (H, W, 3) uint8
+        arrays, oldest frame first, cameras in the layout's order), ``ego_history`` ((P+1, 3)
+        poses, current last),
         optional ``history_valid``, ``command`` (0/1/2 or left/straight/right); ``speed`` is
         accepted and unused (the sequence carries no ego status)."""
         from lapla.vla.heads import select
