@@ -218,7 +218,7 @@ def prepare_checkpoints(directory: str | Path, expected_hash: str, log=print) ->
     if not last.is_file():
         return None
     try:
-        ckpt = torch.load(last, map_location="cpu", weights_only=False)
+        ckpt = torch.load(last, map_location="cpu", weights_only=True)
         found = ckpt.get("lapla_config_hash")
         step = ckpt.get("global_step")
     except Exception as e:  # a truncated file from a kill during the write
