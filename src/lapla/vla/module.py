@@ -152,6 +152,12 @@ class LastCheckpoint(L.Callback):
         trainer.save_checkpoint(tmp)
         if trainer.is_global_zero:
             os.replace(tmp, self.path)
+            # a sidecar with the config hash: deciding to resume needs no unpickling of the checkpoint
+            info = {"lapla_config_hash": trainer.lightning_module.config_hash, "global_step": int(trainer.global_step)}
+            side = self.path.with_suffix(".json")
+            side_tmp = side.with_name(f".{side.name}.tmp")
+            side_tmp.write_text(json.dumps(info))
+            os.replace(side_tmp, side)
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
         self.save(trainer)
@@ -217,18 +223,17 @@ def prepare_checkpoints(directory: str | Path, expected_hash: str, log=print) ->
     last = directory / LAST
     if not last.is_file():
         return None
-    try:
-        ckpt = torch.load(last, map_location="cpu", weights_only=True)
-        found = ckpt.get("lapla_config_hash")
-        step = ckpt.get("global_step")
-    except Exception as e:  # a truncated file from a kill during the write
-        found, step = f"unreadable ({type(e).__name__})", None
+    try:  # the sidecar written with last.ckpt (see LastCheckpoint.save)
+        info = json.loads(last.with_suffix(".json").read_text())
+        found, step = info.get("lapla_config_hash"), info.get("global_step")
+    except (OSError, ValueError) as e:  # missing or truncated: the checkpoint cannot be trusted
+        found, step = f"unreadable sidecar ({type(e).__name__})", None
     if found == expected_hash:
         log(f"finetune: resuming from {last} (step {step}, config {expected_hash})")
         return last
     log(f"finetune: {last} is from another config ({found} != {expected_hash}): starting fresh")
-    for p in directory.glob("*.ckpt"):
-        p.unlink()
+    for p in [*directory.glob("*.ckpt"), last.with_suffix(".json")]:
+        p.unlink(missing_ok=True)
     return None
 
 
