@@ -131,7 +131,7 @@ def _torchrun(root: Path, *modes: str) -> dict:
     proc = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, f"{modes} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
     return {mode: {"ranks": [json.loads((root / f"{mode}_rank{r}.json").read_text()) for r in range(WORLD)],
-                   "weights": torch.load(root / f"{mode}_weights.pt")} for mode in modes}
+                   "weights": torch.load(root / f"{mode}_weights.pt", weights_only=True)} for mode in modes}
 
 
 @pytest.fixture(scope="module")
@@ -315,7 +315,14 @@ def test_finetune_deepspeed_one_process(tmp_path, one_process_group):
     ds_killed, ds_resumed, ds, ds_params = runs["deepspeed"]
     assert isinstance(ds_killed.strategy, DeepSpeedCPUStrategy) and ds_killed.strategy.world_size == 1
     assert ds_killed.strategy.deepspeed_engine.zero_optimization_stage() == 2
-    ckpt = torch.load(f"{ds_params.checkpoints}/{LAST}", map_location="cpu", weights_only=False)
+    import importlib
+
+    path = f"{ds_params.checkpoints}/{LAST}"
+    unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(path)
+    assert all(g.startswith("deepspeed.") for g in unsafe), unsafe  # only DeepSpeed's own objects
+    allowed = [getattr(importlib.import_module(m), n) for m, n in (g.rsplit(".", 1) for g in unsafe)]
+    with torch.serialization.safe_globals(allowed):  # allow-listed by name, then a weights-only load
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
     assert set(ckpt["state_dict"]) == {f"model.{n}" for n in ds["model"].trainable_names()}
     assert ckpt["lapla_config_hash"] == ds["config_hash"] and ckpt["global_step"] == steps
     (opt,) = ckpt["optimizer_states"]

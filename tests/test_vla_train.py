@@ -74,7 +74,7 @@ def test_checkpoint_holds_only_trained_tensors(trained):
     from lapla.vla.module import LAST
 
     result, params, _ = trained
-    ckpt = torch.load(f"{params.checkpoints}/{LAST}", map_location="cpu", weights_only=False)
+    ckpt = torch.load(f"{params.checkpoints}/{LAST}", map_location="cpu", weights_only=True)
     names = {f"model.{n}" for n in result["model"].trainable_names()}
     assert set(ckpt["state_dict"]) == names
     assert ckpt["lapla_config_hash"] == result["config_hash"]

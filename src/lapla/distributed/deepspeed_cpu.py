@@ -29,6 +29,7 @@ import os
 import sys
 from typing import Any
 
+import torch
 from lightning.fabric.utilities.seed import reset_seed
 from lightning.pytorch.accelerators import CPUAccelerator
 from lightning.pytorch.strategies import DeepSpeedStrategy
@@ -149,8 +150,17 @@ class DeepSpeedCPUStrategy(DeepSpeedStrategy):
         if not self.single_file:
             return super().load_checkpoint(checkpoint_path, weights_only)
         checkpoint_path = self.broadcast(checkpoint_path)
-        # the ZeRO partitions hold DeepSpeed objects (a loss scaler, enums): not weights_only
-        return self.checkpoint_io.load_checkpoint(checkpoint_path, weights_only=False)
+        # The ZeRO partitions hold DeepSpeed objects (a loss scaler): allow-list exactly those, by
+        # name, and load weights-only; anything else in the file is refused.
+        import importlib
+
+        unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(checkpoint_path)
+        foreign = [g for g in unsafe if not g.startswith("deepspeed.")]
+        if foreign:
+            raise ValueError(f"{checkpoint_path}: refusing to load objects that are not DeepSpeed's: {foreign}")
+        allowed = [getattr(importlib.import_module(m), n) for m, n in (g.rsplit(".", 1) for g in unsafe)]
+        with torch.serialization.safe_globals(allowed):
+            return self.checkpoint_io.load_checkpoint(checkpoint_path, weights_only=True)
 
     @property
     def lightning_restore_optimizer(self) -> bool:
