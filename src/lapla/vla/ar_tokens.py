@@ -37,13 +37,12 @@ import inspect
 import numpy as np
 import torch
 import torch.nn.functional as F
-from peft import LoraConfig, inject_adapter_in_model
 from torch import nn
 from transformers.models.emu3.modeling_emu3 import Emu3TextModel
 
 from lapla.prior import kdisk
 from lapla.vla.heads import MLP
-from lapla.vla.model import LaPlaModel
+from lapla.vla.model import LaPlaModel, adapt_backbone
 from lapla.vla.module import VLAModule
 from lapla.vla.sequence import IGNORE, SequenceLayout, instruction_table
 
@@ -216,11 +215,7 @@ class ARTokensModel(LaPlaModel):
                              "(fit_train_codebook), Planner.load reads it from the artifact (set_codebook)")
         self.params, self.variant = params, params.variant
         self.T, self.P = future_steps, history_steps
-        for p in backbone.parameters():
-            p.requires_grad_(False)
-        lora = LoraConfig(r=params.lora.r, lora_alpha=params.lora.alpha, lora_dropout=params.lora.dropout,
-                          target_modules=params.lora.target_modules, bias="none")
-        self.emu = inject_adapter_in_model(lora, backbone)
+        self.emu = adapt_backbone(backbone, params)
         self.tokenizer = tokenizer
         d = backbone.config.text_config.hidden_size
         self.prior = prior

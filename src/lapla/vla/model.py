@@ -23,17 +23,22 @@ from lapla.vla.sequence import SequenceLayout, instruction_table
 M1_FEATURE_SCALE = (5.0, 5.0, 1.0)
 
 
+def adapt_backbone(backbone, params):
+    """Freeze every backbone weight, then inject the (trainable) LoRA adapters of ``vla.lora``."""
+    for p in backbone.parameters():
+        p.requires_grad_(False)
+    lora = LoraConfig(r=params.lora.r, lora_alpha=params.lora.alpha, lora_dropout=params.lora.dropout,
+                      target_modules=params.lora.target_modules, bias="none")
+    return inject_adapter_in_model(lora, backbone)
+
+
 class LaPlaModel(nn.Module):
     def __init__(self, backbone, tokenizer, prior, params, future_steps: int, history_steps: int, n_visual: int,
                  dt: float):
         super().__init__()
         self.params, self.variant = params, params.variant
         self.T, self.P = future_steps, history_steps
-        for p in backbone.parameters():
-            p.requires_grad_(False)
-        lora = LoraConfig(r=params.lora.r, lora_alpha=params.lora.alpha, lora_dropout=params.lora.dropout,
-                          target_modules=params.lora.target_modules, bias="none")
-        self.emu = inject_adapter_in_model(lora, backbone)
+        self.emu = adapt_backbone(backbone, params)
         self.tokenizer = tokenizer
         d = backbone.config.text_config.hidden_size
         wide = d * params.hidden_mult
