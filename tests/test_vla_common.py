@@ -69,3 +69,19 @@ def random_batch(layout, n_visual_per_view: int, vocab_ids, b: int = 2, seed: in
         "future": torch.tensor(g.normal(size=(b, layout.future_steps, 3)), dtype=torch.float32),
         "future_valid": torch.ones(b, layout.future_steps, dtype=torch.bool),
     }
+
+
+def tiny_planner(tmp: Path, factory, variant: str = "M3", **changes) -> Path:
+    """Train (a few steps) and export a tiny planner on synthetic frames; returns its directory.
+    Seconds on one core; for tests of everything downstream of the planner (serving, closed loop,
+    registry)."""
+    from lapla.vla.module import fit_vla
+    from lapla.vla.planner import export_planner
+
+    tmp = Path(tmp)
+    data = write_dataset(tmp / "data", factory)
+    prior = write_prior(tmp)
+    params = vla_params(tmp, data, variant=variant, **changes)
+    result = fit_vla(params, factory.layout, str(prior), 0, log=lambda *_: None)
+    export_planner(result, params, factory.layout, params.output, {"val/l2_3s": 1.0})
+    return Path(params.output)

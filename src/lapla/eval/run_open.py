@@ -60,14 +60,14 @@ def run(params, dataset_dir: str, seed: int) -> dict:
         predictions["ego-status MLP"] = (baselines.predict_ego_mlp(mlp, val), None)
     planner_info = {}
     if params.planner:
-        from lapla.vla.planner import Planner
+        from lapla.vla.planner import Planner, artifact_digest
 
         planner = Planner.load(params.planner)
         outs = [planner.plan(observation(fr)) for fr in val]
         variant = planner.params.variant
         cands = np.stack([o["candidates"][..., :2] for o in outs])
         predictions[f"LaPla {variant} (N=1 plan)"] = (np.stack([o["plan"][:, :2] for o in outs]), cands)
-        planner_info = {"variant": variant, "candidates": int(cands.shape[1])}
+        planner_info = {"variant": variant, "candidates": int(cands.shape[1]), "digest": artifact_digest(params.planner)}
     rows, commands, figures = [], {}, []
     spread = np.linspace(0, len(val) - 1, min(params.plot_frames, len(val))).round().astype(int) if params.plot_frames else []
     for label, (pred, cands) in predictions.items():

@@ -35,6 +35,22 @@ from lapla.io import atomic_directory
 TRAINED, CONFIG = "trained.safetensors", "config.json"
 
 
+def artifact_digest(directory: str | Path) -> str:
+    """sha256 over the planner directory's files (relative path and content, in sorted order): the
+    identity evaluations and the registry record, so a promotion gate can check that both
+    evaluations scored the same artifact."""
+    import hashlib
+
+    root = Path(directory)
+    if not (root / CONFIG).is_file():
+        raise FileNotFoundError(f"{root}: not a planner artifact (no {CONFIG})")
+    total = hashlib.sha256()
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        total.update(path.relative_to(root).as_posix().encode() + b"\0")
+        total.update(hashlib.sha256(path.read_bytes()).hexdigest().encode() + b"\n")
+    return total.hexdigest()
+
+
 def export_planner(result: dict, params, layout, directory: str | Path, metrics: dict | None = None) -> dict:
     from lapla.prior.frozen import resolve
 
@@ -53,6 +69,26 @@ def export_planner(result: dict, params, layout, directory: str | Path, metrics:
     return config
 
 
+def resolve_planner(planner: str | Path) -> Path:
+    """A local planner directory for ``planner``: a path, or a registry URI
+    (``models:/lapla-planner@champion``, ``models:/lapla-planner/3``, ``runs:/...``) whose artifacts
+    are downloaded by MLflow and searched for the exported planner (a folder with config.json and
+    trained.safetensors)."""
+    text = str(planner)
+    if ":/" not in text:
+        path = Path(text)
+        if not (path / CONFIG).is_file() or not (path / TRAINED).is_file():
+            raise FileNotFoundError(f"{path}: not a planner artifact (needs {CONFIG} and {TRAINED})")
+        return path
+    import mlflow
+
+    local = Path(mlflow.artifacts.download_artifacts(artifact_uri=text))
+    found = sorted(p.parent for p in local.rglob(CONFIG) if (p.parent / TRAINED).is_file())
+    if not found:
+        raise FileNotFoundError(f"{text}: its artifacts hold no planner (no folder with {CONFIG} and {TRAINED})")
+    return min(found, key=lambda p: len(p.parts))
+
+
 class Planner:
     def __init__(self, model, params, layout, backbone, config: dict):
         self.model, self.params, self.layout, self.backbone, self.config = model, params, layout, backbone, config
@@ -65,7 +101,7 @@ class Planner:
         from lapla.vla.backbone import load_backbone
         from lapla.vla.module import build_module
 
-        path = Path(path)
+        path = resolve_planner(path)
         config = json.loads((path / CONFIG).read_text())
         params = Params.model_validate(config["vla"])
         layout = Layout.from_json(json.dumps(config["layout"]))
