@@ -148,6 +148,34 @@ stages:
       - reports/finetune/mlflow_run.json:
           cache: false
 
+  finetune_ar_tokens:              # the AutoVLA-style baseline: same vla settings, variant ar_tokens
+    cmd: python pipeline/finetune.py --variant ar_tokens
+    deps:
+      - pipeline/finetune.py
+      - src/lapla/vla
+      - src/lapla/prior/frozen.py
+      - src/lapla/prior/rvq_vae.py
+      - src/lapla/prior/kdisk.py
+      - src/lapla/data/shards.py
+      - src/lapla/config/__init__.py
+      - src/lapla/config/vla.py
+      - data/extract
+      - models/prior_frozen
+    params:
+      - base
+      - extract.layout
+      - freeze.output
+      - vla
+    outs:
+      - models/finetune_ar_tokens:
+          persist: true
+      - models/planner_ar_tokens
+    metrics:
+      - reports/finetune_ar_tokens/metrics.json:
+          cache: false
+      - reports/finetune_ar_tokens/mlflow_run.json:
+          cache: false
+
   eval_open:
     cmd: python pipeline/eval_open.py
     deps:

@@ -86,7 +86,7 @@ vla:                               # the LaPla VLA fine-tuning (finetune stage);
   output: models/planner
   candidates: 20                   # N
   deterministic: false             # N = 1, zero perturbation
-  select: medoid                   # medoid | mean | first: the candidate Planner.plan returns
+  select: score                    # score (learned selector) | medoid | mean | first: the candidate Planner.plan returns
   smooth_l1_beta: 0.5
   vqa_weight: 0.1                  # lambda
   strategy: auto                   # auto (CPU; DDP over gloo when devices > 1) | ddp | deepspeed (ZeRO on CPU/gloo or CUDA)

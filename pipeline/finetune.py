@@ -2,6 +2,11 @@
 
 Reads `base`, `extract.layout`, `freeze.output` (the frozen prior) and `vla`; writes `vla.checkpoints`
 (a persist out: `last.ckpt` resumes a killed run), `vla.output` (the planner) and reports/finetune/metrics.json.
+
+`python pipeline/finetune.py --variant ar_tokens` is the `finetune_ar_tokens` stage: the same `vla`
+settings with another variant, written beside the default (`<vla.checkpoints>_ar_tokens`,
+`<vla.output>_ar_tokens`, reports/finetune_ar_tokens/), so the AR-tokens baseline is trained on the
+same backbone and inputs for the evaluations.
 """
 
 from __future__ import annotations
@@ -14,9 +19,27 @@ from pathlib import Path
 from lapla.config import ParamsError, load_section
 
 
-def main() -> int:
+def variant_params(params, variant: str | None):
+    """``params`` as they are, or with another variant whose checkpoints and planner go beside the
+    default's (suffix ``_<variant>``)."""
+    if variant is None or variant == params.variant:
+        return params, "finetune"
+    from lapla.config import validate_section
+
+    raw = {**params.model_dump(), "variant": variant, "checkpoints": f"{params.checkpoints}_{variant}",
+           "output": f"{params.output}_{variant}"}
+    return validate_section("vla", raw), f"finetune_{variant}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variant", help="train this vla.variant beside the default (e.g. ar_tokens)")
+    args = ap.parse_args(argv)
     try:
         base, extract, freeze, params = (load_section(s) for s in ("base", "extract", "freeze", "vla"))
+        params, stage = variant_params(params, args.variant)
         from lapla.vla.module import strategy_for
 
         strategy_for(params)
@@ -41,9 +64,9 @@ def main() -> int:
             print(f"finetune: {params.data} has {key} = {getattr(layout, key)}, extract.layout.{key} = "
                   f"{getattr(lay, key)}: re-run extract", file=sys.stderr)
             return 2
-    reports = Path(base.reports_dir) / "finetune"
-    with stage_run("finetune", base, {"base": base.model_dump(), "extract.layout": lay.model_dump(),
-                                      "freeze.output": freeze.output, "vla": params.model_dump()}) as run:
+    reports = Path(base.reports_dir) / stage
+    with stage_run(stage, base, {"base": base.model_dump(), "extract.layout": lay.model_dump(),
+                                 "freeze.output": freeze.output, "vla": params.model_dump()}) as run:
         logger = MLFlowLogger(run_id=run.info.run_id, tracking_uri=tracking_uri(base.tracking_uri))
         result = fit_vla(params, layout, freeze.output, base.seed, logger=logger)
         counts = result["counts"]

@@ -37,7 +37,8 @@ def env(tmp_path_factory):
                 bdir=bdir, prior=prior, model=model, module=module, batch=batch, enc=enc)
 
 
-EXPECTED_TRAINABLE = ("lora_A", "lora_B", "queries", "phi_hist.", "phi_fut.", "perturb.bases", "perturb.scales")
+EXPECTED_TRAINABLE = ("lora_A", "lora_B", "queries", "phi_hist.", "phi_fut.", "perturb.bases", "perturb.scales",
+                      "phi_score.")
 
 
 def test_exact_trainable_set_gets_gradients(env):
@@ -132,6 +133,26 @@ def test_bon_loss_picks_min_candidate():
         assert idx[i] == int(torch.stack(per).argmin())
     assert idx[0] == 3 and idx[1] == 1
     torch.testing.assert_close(loss, torch.stack(manual).mean())
+
+
+def test_selector_trains_alone_and_picks_its_top_candidate(env):
+    from lapla.vla.heads import bon_loss, select, select_loss
+
+    model, batch = env["model"], env["batch"]
+    model.zero_grad(set_to_none=True)
+    out = model(batch)
+    assert out["scores"].shape == (len(batch["future"]), env["params"].num_candidates)
+    _, best = bon_loss(out["candidates"], batch["future"], batch["future_valid"], 0.5)
+    select_loss(out["scores"], best, batch["future_valid"]).backward()
+    grads = {n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert grads and all(n.startswith("phi_score.") for n in grads), sorted(grads)[:5]
+    model.zero_grad(set_to_none=True)
+    # selection: the argmax of the scores, a real candidate
+    cands = torch.arange(2 * 3 * 6 * 3, dtype=torch.float32).reshape(2, 3, 6, 3)
+    scores = torch.tensor([[0.0, 2.0, 1.0], [5.0, 0.0, 1.0]])
+    picked = select(cands, "score", scores)
+    assert torch.equal(picked[0], cands[0, 1]) and torch.equal(picked[1], cands[1, 0])
+    assert torch.equal(select(cands, "score", None), cands[:, 0])
 
 
 def test_tiny_checkpoint_round_trip_local_files_only(env, tmp_path):

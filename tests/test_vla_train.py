@@ -4,6 +4,7 @@ uninterrupted run, a changed config starts fresh, and the exported Planner plans
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import lightning as L
 import numpy as np
@@ -134,3 +135,22 @@ def test_variants_train(setup, variant):
         assert any(n.startswith("decoder.") for n in names)
     if variant == "M3_no_vqa":
         assert not params.uses_vqa
+
+
+def test_finetune_variant_stage_writes_beside_the_default():
+    import importlib.util
+
+    from lapla.config import ParamsError, validate_section
+
+    spec = importlib.util.spec_from_file_location("finetune_stage", Path(__file__).parents[1] / "pipeline" / "finetune.py")
+    stage = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(stage)
+    params = validate_section("vla", {"checkpoints": "models/finetune", "output": "models/planner"})
+    same, name = stage.variant_params(params, None)
+    assert same is params and name == "finetune"
+    ar, name = stage.variant_params(params, "ar_tokens")
+    assert (ar.variant, ar.checkpoints, ar.output, name) == ("ar_tokens", "models/finetune_ar_tokens",
+                                                             "models/planner_ar_tokens", "finetune_ar_tokens")
+    assert ar.lora == params.lora and ar.train == params.train
+    with pytest.raises(ParamsError, match="vla.variant"):
+        stage.variant_params(params, "M9")

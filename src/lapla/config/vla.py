@@ -76,7 +76,7 @@ class Params(Section):
     output: str = "models/planner"
     candidates: int = Field(20, ge=1, le=1024)  # N
     deterministic: bool = False  # N = 1, zero perturbation
-    select: Literal["medoid", "mean", "first"] = "medoid"  # which candidate `plan` returns
+    select: Literal["score", "medoid", "mean", "first"] = "score"  # which candidate `plan` returns
     smooth_l1_beta: float = Field(0.5, gt=0, le=10)
     vqa_weight: float = Field(0.1, ge=0, le=100)  # lambda
     vqa_pairs: int = Field(1, ge=1, le=16)  # QA pairs in the suffix of one sample

@@ -55,11 +55,23 @@ def bon_loss(candidates: torch.Tensor, target: torch.Tensor, valid: torch.Tensor
     return (best * has).sum() / has.sum().clamp(min=1), idx
 
 
-def select(candidates: torch.Tensor, how: str) -> torch.Tensor:
-    """(B, N, T, 3) -> (B, T, 3). ``first``: candidate 0; ``mean``: the mean candidate;
-    ``medoid``: the candidate with the smallest mean L2 to the others (a real decoded candidate)."""
-    if how == "first" or candidates.shape[1] == 1:
+def select_loss(scores: torch.Tensor, best: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of the selector's scores (B, N) against the Best-of-N winner (B,), over
+    samples with at least one valid future step."""
+    has = valid.any(-1).float()
+    ce = F.cross_entropy(scores.float(), best, reduction="none")
+    return (ce * has).sum() / has.sum().clamp(min=1)
+
+
+def select(candidates: torch.Tensor, how: str, scores: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, N, T, 3) -> (B, T, 3). ``score``: the candidate the learned selector ranks first (its
+    scores (B, N) predict which candidate Best-of-N training would pick); ``first``: candidate 0;
+    ``mean``: the mean candidate; ``medoid``: the candidate with the smallest mean L2 to the others.
+    ``score`` without scores (one candidate) is ``first``."""
+    if how == "first" or candidates.shape[1] == 1 or (how == "score" and scores is None):
         return candidates[:, 0]
+    if how == "score":
+        return candidates[torch.arange(len(candidates)), scores.argmax(-1)]
     if how == "mean":
         return candidates.mean(1)
     xy = candidates[..., :2].flatten(2)  # B N T*2

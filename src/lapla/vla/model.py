@@ -2,7 +2,9 @@
 
 Trainable, and nothing else: the LoRA adapters (peft, on the language model's attention
 projections, selected by a regex so the image tokenizer's attention is left alone), the action
-queries P, phi_hist, phi_fut and the perturbation bases/scales. Variants: ``M3`` (frozen prior
+queries P, phi_hist, phi_fut, the perturbation bases/scales and (N > 1) the selector phi_score,
+which learns from detached query states which candidate Best-of-N training picks, so the
+deterministic plan is the candidate the scene calls for. Variants: ``M3`` (frozen prior
 decoder), ``M3_no_vqa`` (same, no VQA suffix), ``M2`` (a trainable copy of the prior decoder,
 initialised from it), ``M1`` (an MLP regressing waypoints from the query states; no prior). The
 frozen backbone and prior stay in eval mode even while the module trains (no dropout, the prior's
@@ -57,6 +59,8 @@ class LaPlaModel(nn.Module):
             self.phi_fut = MLP(d, wide, d_z)
             self.perturb = Perturbation(params.num_candidates, d_z, deterministic=params.num_candidates == 1,
                                         seed=params.backbone.seed + 2)
+            if params.num_candidates > 1:  # the selector: which candidate will be closest to GT
+                self.phi_score = MLP(d, wide, params.num_candidates)
             if self.variant == "M2":
                 self.decoder = copy.deepcopy(prior.f_dec)
                 for p in self.decoder.parameters():
@@ -116,6 +120,8 @@ class LaPlaModel(nn.Module):
         qs = self.seq.query_start
         hq = h[:, qs : qs + self.T]
         out = {"candidates": self.decode(hq.float()), "query_states": hq}
+        if hasattr(self, "phi_score"):  # on detached states: the selector never steers the plan itself
+            out["scores"] = self.phi_score(hq.float().mean(1).detach())
         if use_vqa:
             start = self.seq.prefix_length - 1  # the last query predicts the first VQA token
             out["vqa_logits"] = self.emu.lm_head(h[:, start : start + batch["vqa_ids"].shape[1]])

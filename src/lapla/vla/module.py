@@ -23,7 +23,7 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
-from lapla.vla.heads import bon_loss, select
+from lapla.vla.heads import bon_loss, select, select_loss
 
 LAST = "last.ckpt"
 HORIZONS = (1.0, 2.0, 3.0)
@@ -56,13 +56,16 @@ class VLAModule(L.LightningModule):
     # ------------------------------------------------------------------ steps
     def losses(self, batch: dict) -> dict:
         out = self.model(batch, with_vqa=self.params.uses_vqa)
-        plan, _ = bon_loss(out["candidates"], batch["future"], batch["future_valid"], self.params.smooth_l1_beta)
+        plan, best = bon_loss(out["candidates"], batch["future"], batch["future_valid"], self.params.smooth_l1_beta)
         res = {"loss_plan": plan, "loss": plan}
+        if "scores" in out:  # the selector's input is detached: this term trains phi_score alone
+            res["loss_select"] = select_loss(out["scores"], best, batch["future_valid"])
+            res["loss"] = res["loss"] + res["loss_select"]
         if "vqa_logits" in out:
             vqa = F.cross_entropy(out["vqa_logits"].flatten(0, 1).float(), batch["vqa_labels"].flatten(),
                                   ignore_index=-100)
             res["loss_vqa"] = vqa
-            res["loss"] = plan + self.params.vqa_weight * vqa
+            res["loss"] = res["loss"] + self.params.vqa_weight * vqa
         return res
 
     def training_step(self, batch, batch_idx):
@@ -71,6 +74,8 @@ class VLAModule(L.LightningModule):
         self.log("train/loss_plan", res["loss_plan"], batch_size=b, prog_bar=True)
         if "loss_vqa" in res:
             self.log("train/loss_vqa", res["loss_vqa"], batch_size=b)
+        if "loss_select" in res:
+            self.log("train/loss_select", res["loss_select"], batch_size=b)
         self.log("train/loss", res["loss"], batch_size=b)
         self.log("lr", self.optimizers().param_groups[0]["lr"], batch_size=b)
         now = time.perf_counter()
@@ -82,7 +87,7 @@ class VLAModule(L.LightningModule):
     def validation_step(self, batch, batch_idx):
         out = self.model(batch)
         self._val.append(horizon_errors(out["candidates"], batch["future"], batch["future_valid"], self.dt,
-                                        self.params.select).detach())
+                                        self.params.select, out.get("scores")).detach())
 
     def on_validation_epoch_end(self):
         if not self._val:
@@ -163,10 +168,10 @@ class LastCheckpoint(L.Callback):
         self.save(trainer)
 
 
-def horizon_errors(candidates, future, valid, dt: float, how: str) -> torch.Tensor:
+def horizon_errors(candidates, future, valid, dt: float, how: str, scores=None) -> torch.Tensor:
     """(B, 2, len(HORIZONS)): per sample, the L2 (m) of the selected plan at 1/2/3 s (UniAD-style,
     at that step) and whether that step is valid."""
-    plan = select(candidates, how)
+    plan = select(candidates, how, scores)
     err = torch.linalg.norm(plan[..., :2] - future[..., :2], dim=-1)  # B T
     cols = []
     for s in HORIZONS:
@@ -187,8 +192,8 @@ def evaluate(model, loader, dt: float) -> tuple[dict, torch.Tensor]:
     for batch in loader:
         out = model(batch)
         stats.append(horizon_errors(out["candidates"], batch["future"], batch["future_valid"],
-                                    dt, model.params.select))
-        preds.append(select(out["candidates"], model.params.select))
+                                    dt, model.params.select, out.get("scores")))
+        preds.append(select(out["candidates"], model.params.select, out.get("scores")))
     s = torch.cat(stats).sum(0)
     res = {f"l2_{h:g}s": float(s[0, k] / s[1, k]) for k, h in enumerate(HORIZONS) if s[1, k] > 0}
     res["l2_avg"] = sum(res.values()) / max(1, len(res))

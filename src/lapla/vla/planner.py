@@ -15,9 +15,10 @@
 ``Planner.load(path).plan(observation)`` runs one forward pass (``ar_tokens``: greedy decoding,
 one prefill + T-1 KV-cached steps, N = 1) and returns ``candidates`` (N, T, 3) and ``plan`` (T, 3)
 (x, y, heading in the current ego frame). The plan is chosen by
-``vla.select``: ``medoid`` (default; the candidate with the smallest mean L2 distance to the other
-candidates, so the plan is itself a decoded, kinematically consistent candidate), ``mean``, or
-``first`` (candidate 0, the deterministic mode's only one). The oracle selector lives in evaluation.
+``vla.select``: ``score`` (default; the candidate the learned selector phi_score ranks first),
+``medoid`` (the candidate with the smallest mean L2 distance to the other candidates), ``mean``, or
+``first`` (candidate 0, the deterministic mode's only one); every choice but ``mean`` is a decoded,
+kinematically consistent candidate. The oracle selector lives in evaluation.
 """
 
 from __future__ import annotations
@@ -152,4 +153,4 @@ class Planner:
         out = self.model(self.batch(observation))
         cands = out["candidates"]
         return {"candidates": cands[0].numpy().astype(np.float32),
-                "plan": select(cands, self.params.select)[0].numpy().astype(np.float32)}
+                "plan": select(cands, self.params.select, out.get("scores"))[0].numpy().astype(np.float32)}
