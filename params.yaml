@@ -115,5 +115,6 @@ eval_open:                         # open-loop L2 / collision, ST-P3 and UniAD c
   planner: models/planner          # the finetune artifact; null scores the baselines only
   baselines: [constant_velocity, ego_mlp]
   ego_mlp: {hidden: 64, steps: 400, lr: 0.003}
+  blank_cameras: true              # also score the planner with black camera views: the camera-use check
   plot_frames: 6
   output: reports/eval_open

@@ -19,5 +19,6 @@ class Params(Section):
     planner: str | None = "models/planner"  # the finetune stage's artifact; null scores baselines only
     baselines: list[Literal["constant_velocity", "ego_mlp"]] = ["constant_velocity", "ego_mlp"]
     ego_mlp: EgoMLPParams = EgoMLPParams()
+    blank_cameras: bool = True  # also score the planner with every camera view blanked (does it use them?)
     plot_frames: int = Field(6, ge=0, le=64)  # val frames drawn in the BEV figure (a fixed, spread set)
     output: str = "reports/eval_open"

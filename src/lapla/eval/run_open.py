@@ -66,8 +66,13 @@ def run(params, dataset_dir: str, seed: int) -> dict:
         outs = [planner.plan(observation(fr)) for fr in val]
         variant = planner.params.variant
         cands = np.stack([o["candidates"][..., :2] for o in outs])
-        predictions[f"LaPla {variant} (N=1 plan)"] = (np.stack([o["plan"][:, :2] for o in outs]), cands)
+        plan = np.stack([o["plan"][:, :2] for o in outs])
+        predictions[f"LaPla {variant} (N=1 plan)"] = (plan, cands)
         planner_info = {"variant": variant, "candidates": int(cands.shape[1]), "digest": artifact_digest(params.planner)}
+        if params.blank_cameras:  # the camera-use check: same frames, every view black
+            blanked = np.stack([planner.plan(observation(fr), blank=True)["plan"][:, :2] for fr in val])
+            predictions[f"LaPla {variant} (N=1 plan, cameras blanked)"] = (blanked, None)
+            planner_info["cameras_blanked_plan_change_m"] = float(np.linalg.norm(plan - blanked, axis=-1).mean())
     rows, commands, figures = [], {}, []
     spread = np.linspace(0, len(val) - 1, min(params.plot_frames, len(val))).round().astype(int) if params.plot_frames else []
     for label, (pred, cands) in predictions.items():
@@ -76,8 +81,9 @@ def run(params, dataset_dir: str, seed: int) -> dict:
         if cands is not None and cands.shape[1] > 1:
             rows.append((label.replace("N=1 plan", f"N={cands.shape[1]} oracle"), result["oracle"]))
         commands[label] = by_command(pred, data)
-        figures.append((label, [val[i] for i in spread], [pred[i] for i in spread],
-                        [cands[i] if cands is not None else None for i in spread]))
+        if "blanked" not in label:
+                figures.append((label, [val[i] for i in spread], [pred[i] for i in spread],
+                            [cands[i] if cands is not None else None for i in spread]))
     return {"rows": rows, "by_command": commands, "figures": figures, "source": val[0].source,
             "samples": len(val), "planner": planner_info}
 

@@ -141,16 +141,17 @@ class Planner:
                 "command": torch.tensor([cmd])}
 
     @torch.no_grad()
-    def plan(self, observation: dict) -> dict:
+    def plan(self, observation: dict, blank: bool = False) -> dict:
         """One forward pass (ar_tokens: T decoding steps) -> {"candidates": (N, T, 3), "plan": (T, 3)}
         numpy float32. The observation: ``images`` ((H+1) x C encoded bytes or (H, W, 3) uint8
         arrays, oldest frame first, cameras in the layout's order), ``ego_history`` ((P+1, 3)
         poses, current last),
         optional ``history_valid``, ``command`` (0/1/2 or left/straight/right); ``speed`` is
-        accepted and unused (the sequence carries no ego status)."""
+        accepted and unused (the sequence carries no ego status). ``blank``: every view replaced by a
+        black image (the camera-use check)."""
         from lapla.vla.heads import select
 
-        out = self.model(self.batch(observation))
+        out = self.model(self.batch(observation, blank))
         cands = out["candidates"]
         return {"candidates": cands[0].numpy().astype(np.float32),
                 "plan": select(cands, self.params.select, out.get("scores"))[0].numpy().astype(np.float32)}

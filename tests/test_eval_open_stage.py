@@ -1,0 +1,61 @@
+"""The eval_open stage's logic on a tiny trained planner: every row, the camera-use check, the
+planner's identity, the table and the BEV figures."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+from conftest import FrameFactory
+from test_vla_common import tiny_planner
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+@pytest.fixture(scope="module")
+def scored(tmp_path_factory):
+    from lapla.config import validate_section
+    from lapla.eval import run_open
+
+    tmp = tmp_path_factory.mktemp("eval_open")
+    planner = tiny_planner(tmp, FrameFactory())
+    params = validate_section("eval_open", {"planner": str(planner), "ego_mlp": {"steps": 5}, "plot_frames": 2})
+    return tmp, planner, run_open.run(params, str(tmp / "data"), 0)
+
+
+def test_rows_cover_planner_oracle_blanked_and_baselines(scored):
+    _, planner, result = scored
+    labels = [label for label, _ in result["rows"]]
+    assert sorted(labels) == sorted(["LaPla M3 (N=1 plan)", "LaPla M3 (N=4 oracle)",
+                                     "LaPla M3 (N=1 plan, cameras blanked)", "constant velocity", "ego-status MLP"])
+    rows = dict(result["rows"])
+    for label, r in rows.items():
+        if "oracle" in label:
+            continue
+        for conv in ("uniad", "stp3"):
+            assert np.isfinite(r[conv]["l2_avg"]) and 0 <= r[conv]["collision_avg"] <= 100, (label, conv)
+    from lapla.vla.planner import artifact_digest
+
+    info = result["planner"]
+    assert info["digest"] == artifact_digest(planner) and info["variant"] == "M3" and info["candidates"] == 4
+    assert info["cameras_blanked_plan_change_m"] >= 0
+
+
+def test_table_and_figures(scored, tmp_path):
+    from lapla.eval import run_open
+
+    _, _, result = scored
+    text = run_open.table(result)
+    assert "cameras blanked" in text and "paper" in text.lower()
+    paths = run_open.write_figures(result["figures"], tmp_path / "bev")
+    assert sorted(p.name for p in paths) == sorted({"lapla_m3.png", "constant_velocity.png", "ego-status_mlp.png"})
+    assert all(p.stat().st_size > 1000 for p in paths)
+    json.dumps(result["by_command"])  # serialisable
+
+
+def test_blanking_changes_the_plan(scored):
+    """The tiny model reads its cameras at all: blanking them moves the plan."""
+    _, _, result = scored
+    assert result["planner"]["cameras_blanked_plan_change_m"] > 1e-4
