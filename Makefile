@@ -26,6 +26,7 @@ $(STAMP): requirements.lock pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -r requirements.lock
 	$(PY) -m pip install -q --no-deps -e .
+	$(PY) -c "import lapla.serve.proto as p; p.generate(force=True)"  # gRPC stubs of the driver service
 	rm -f $(VENV)/.installed-* && touch $@
 
 repro: install

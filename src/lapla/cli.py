@@ -4,6 +4,7 @@
     lapla params profile configs/profiles/NAME.yaml   (overrides for `dvc exp run -S`)
     lapla prior reconstruct --prior PATH_OR_MODELS_URI --input traj.npy --output recon.npy
     lapla eval metrics --input FILE.npz --output FILE.json   (see lapla.eval.metrics_cli)
+    lapla serve --planner PATH_OR_MODELS_URI [--host 127.0.0.1] [--port 6789]   (see lapla.serve.server)
 
 ``prior reconstruct`` reads ``[N, L, 3]`` poses (x, y, heading; metres, radians) in an ego frame,
 sampled every ``dt`` seconds of the prior (0.5 s by default: see the artifact's config.json), and
@@ -126,6 +127,14 @@ def _prior_reconstruct(args) -> int:
     return 0
 
 
+def _serve(args) -> int:
+    from lapla.serve.server import run
+
+    if str(args.planner).startswith(("models:/", "runs:/")):
+        _set_tracking(args.params)
+    return run(args)
+
+
 def _eval_metrics(args) -> int:
     from lapla.eval.metrics_cli import run
 
@@ -174,6 +183,22 @@ def main(argv: list[str] | None = None) -> int:
     metrics.add_argument("--input", required=True, help=".npz with pred_xy, gt_xy, gt_mask, occupancy [, candidates]")
     metrics.add_argument("--output", required=True, help="JSON to write")
     metrics.set_defaults(func=_eval_metrics)
+
+    srv = sub.add_parser("serve", help="the AlpaSim-compatible gRPC driver service (egodriver.EgodriverService)")
+    srv.add_argument("--planner", required=True, help="a planner directory or an MLflow models:/ or runs:/ URI")
+    srv.add_argument("--host", default="127.0.0.1", help="address to bind (loopback by default)")
+    srv.add_argument("--port", type=int, default=6789, help="port to bind (0 picks a free one)")
+    srv.add_argument("--workers", type=int, default=16, help="RPC worker threads")
+    srv.add_argument("--max-message-mb", type=float, default=16.0, help="largest request/response (MiB)")
+    srv.add_argument("--max-sessions", type=int, default=256, help="open sessions at most")
+    srv.add_argument("--max-image-pixels", type=int, default=4096 * 4096, help="largest image (width x height)")
+    srv.add_argument("--frame-tolerance-s", type=float, default=None, help="frame time tolerance (default dt/2)")
+    srv.add_argument("--output-rate-hz", type=float, default=None, help="rate of returned poses (default 1/dt)")
+    srv.add_argument("--grace-s", type=float, default=10.0, help="on SIGTERM/SIGINT, time for in-flight calls")
+    srv.add_argument("--allow-shutdown", action="store_true", help="honour the shut_down RPC")
+    srv.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
+    srv.add_argument("--params", default="params.yaml", help="for base.tracking_uri when resolving models:/ URIs")
+    srv.set_defaults(func=_serve)
 
     args = parser.parse_args(argv)
     return args.func(args)

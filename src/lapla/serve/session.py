@@ -1,0 +1,479 @@
+"""One driving session of the planner service, in plain Python (no gRPC).
+
+A :class:`DriveSession` holds what a simulator submits during one rollout: per-camera frame caches,
+the ego trajectory (poses in the scenario's *local* frame), the route (waypoints in the *rig* frame,
+x forward, y left, z up) and the derived navigation command. :meth:`DriveSession.drive` turns them
+into the :class:`lapla.vla.planner.Planner` observation and the plan back into timed local-frame
+poses. The gRPC servicer (:mod:`lapla.serve.server`) is a thin translation layer over it; the
+closed-loop harness and the benchmarks use it in-process.
+
+Observation, for a drive at ``time_now_us`` (dt = the planner's ``layout.dt``, 0.5 s):
+
+* images: for each of the planner's cameras (layout order) and each k = H..0, the cached frame
+  (timestamp = ``frame_end_us``, never later than ``time_now_us``) nearest to
+  ``time_now_us - k dt``; it must lie within ``frame_tolerance_s`` (dt / 2 by default), else the
+  session is not ready yet;
+* ego history: the P+1 poses at ``t_cur - k dt`` (k = P..0, ``t_cur = min(time_now_us, latest
+  pose)``), linearly interpolated (heading unwrapped) from the submitted poses and transformed
+  into the ego frame at ``t_cur`` (the last row is (0, 0, 0)); poses before the first submitted
+  one are marked invalid;
+* command: from the latest route, the first waypoint at least 5 m away: lateral y > +2 m left,
+  y < -2 m right, else straight (a route with no such waypoint keeps the previous command;
+  "straight" before any route).
+
+The plan (T poses at dt spacing in the ego frame) comes back as local-frame poses: first the
+current ego pose at ``time_now_us``, then the waypoints at ``time_now_us + j / output_rate_hz``
+(1 / dt by default: the plan's own steps; another rate resamples the plan linearly); the Best-of-N
+candidates the same way (without the current pose). Until every camera has its frames and a pose
+has arrived, ``drive`` returns an empty plan and the reason.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lapla.data.bev import to_ego_frame, wrap_angle
+from lapla.data.images import decode_image
+from lapla.data.schema import COMMANDS
+
+LOOKAHEAD_M = 5.0  # the route waypoint that sets the command is the first one this far away
+LATERAL_M = 2.0  # |lateral offset| beyond which the command is left/right
+
+
+class SessionError(ValueError):
+    """A request the session cannot accept (the server answers INVALID_ARGUMENT)."""
+
+
+class InvalidRequest(SessionError):
+    """Malformed or inconsistent input: out-of-order timestamps, bad image, unknown camera, ..."""
+
+
+class LimitExceeded(SessionError):
+    """A resource limit (image pixels, number of sessions): RESOURCE_EXHAUSTED."""
+
+
+class UnknownSession(KeyError):
+    """No open session has this id: NOT_FOUND."""
+
+
+class SessionExists(SessionError):
+    """A session with this id is already open: ALREADY_EXISTS."""
+
+
+# ---------------------------------------------------------------- geometry helpers
+
+def yaw_from_quat(w: float, x: float, y: float, z: float) -> float:
+    """The rotation about +z (yaw) of a quaternion (w, x, y, z); normalised first."""
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not math.isfinite(n) or n < 1e-9:
+        raise InvalidRequest(f"quaternion ({w}, {x}, {y}, {z}) has zero or non-finite norm")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def quat_from_yaw(yaw: float) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of a rotation by ``yaw`` about +z."""
+    return math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)
+
+
+def command_from_route(waypoints_rig, lookahead_m: float = LOOKAHEAD_M, lateral_m: float = LATERAL_M) -> str | None:
+    """The command of a route ((K, 2 or 3) waypoints in the rig frame): the first waypoint with
+    ``hypot(x, y) >= lookahead_m`` decides: ``y > lateral_m`` left, ``y < -lateral_m`` right, else
+    straight. None when no waypoint is that far away."""
+    wp = np.atleast_2d(np.asarray(waypoints_rig, np.float64))
+    far = np.flatnonzero(np.hypot(wp[:, 0], wp[:, 1]) >= lookahead_m)
+    if len(far) == 0:
+        return None
+    lateral = wp[far[0], 1]
+    return "left" if lateral > lateral_m else "right" if lateral < -lateral_m else "straight"
+
+
+def ego_to_local(poses_ego: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
+    """(N, 3) poses (x, y, heading) in the ego frame of ``origin`` (local x, y, yaw) -> local frame."""
+    p = np.asarray(poses_ego, np.float64)
+    ox, oy, oh = origin
+    c, s = math.cos(oh), math.sin(oh)
+    out = np.empty_like(p)
+    out[:, 0] = ox + c * p[:, 0] - s * p[:, 1]
+    out[:, 1] = oy + s * p[:, 0] + c * p[:, 1]
+    out[:, 2] = wrap_angle(oh + p[:, 2])
+    return out
+
+
+def resample_plan(plan: np.ndarray, dt: float, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 3) ego-frame waypoints at ``dt, 2 dt, ..`` -> (times_s, poses) at ``j / rate_hz``,
+    j = 1.. up to the plan's horizon, linearly interpolated from the origin (heading unwrapped)."""
+    plan = np.asarray(plan, np.float64)
+    taus = dt * np.arange(1, len(plan) + 1)
+    if abs(rate_hz * dt - 1.0) < 1e-9:
+        return taus, plan
+    n = int(math.floor(len(plan) * dt * rate_hz + 1e-9))
+    new = np.arange(1, n + 1) / rate_hz
+    knots = np.r_[0.0, taus]
+    full = np.vstack([np.zeros(3), plan])
+    heading = np.unwrap(full[:, 2])
+    out = np.stack([np.interp(new, knots, full[:, 0]), np.interp(new, knots, full[:, 1]),
+                    wrap_angle(np.interp(new, knots, heading))], axis=1)
+    return new, out
+
+
+# ---------------------------------------------------------------- cameras
+
+@dataclass(frozen=True)
+class CameraInfo:
+    """A camera of the rollout: its logical id, resolution, pinhole intrinsics (pixels) and its
+    pose on the rig, ``rig_to_camera = (x, y, z, qw, qx, qy, qz)`` (AlpaSim's field: the camera's
+    position and orientation in the rig frame)."""
+
+    logical_id: str
+    width: int = 0
+    height: int = 0
+    fx: float = 0.0
+    fy: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
+    rig_to_camera: tuple[float, float, float, float, float, float, float] = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+
+
+def cameras_from_layout(layout) -> list[CameraInfo]:
+    """The planner's training cameras (``layout.rig``, when it describes them), in layout order;
+    cameras the rig does not describe get the layout's image size and no intrinsics."""
+    out = []
+    for name in layout.cameras:
+        spec = layout.rig.get(name) if isinstance(layout.rig, dict) else None
+        if not isinstance(spec, dict) or "intrinsics" not in spec:
+            out.append(CameraInfo(name, layout.image_width, layout.image_height))
+            continue
+        from scipy.spatial.transform import Rotation
+
+        k = np.asarray(spec["intrinsics"], np.float64)
+        ego_to_cam = np.asarray(spec["ego_to_camera"], np.float64)
+        rot_cam_in_rig = ego_to_cam[:3, :3].T  # columns: the camera axes written in the rig frame
+        qx, qy, qz, qw = Rotation.from_matrix(rot_cam_in_rig).as_quat()
+        out.append(CameraInfo(name, int(spec["width"]), int(spec["height"]), float(k[0, 0]), float(k[1, 1]),
+                              float(k[0, 2]), float(k[1, 2]),
+                              (float(spec["x"]), float(spec["y"]), float(spec["z"]),
+                               float(qw), float(qx), float(qy), float(qz))))
+    return out
+
+
+def image_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from an encoded image's header (no decoding); InvalidRequest if the bytes are
+    not an image Pillow recognises."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return im.size
+    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as e:
+        raise InvalidRequest(f"undecodable image ({type(e).__name__}: {e})") from None
+
+
+# ---------------------------------------------------------------- the session
+
+@dataclass
+class SessionSettings:
+    frame_tolerance_s: float | None = None  # |frame time - wanted time| allowed; None = dt / 2
+    output_rate_hz: float | None = None  # rate of the returned poses; None = 1 / dt (the plan's steps)
+    max_frames_per_camera: int = 32
+    max_image_pixels: int = 4096 * 4096
+    keep_margin_s: float = 1.0  # frames / poses older than the history window plus this are dropped
+
+
+@dataclass
+class DrivePlan:
+    """The answer of :meth:`DriveSession.drive`. ``poses`` (K, 4) = [t_us, x, y, yaw] in the local
+    frame (K = 0 while not ready), ``z`` the current height, ``candidates`` (K-1, 4) each."""
+
+    ready: bool
+    reason: str
+    command: str
+    poses: np.ndarray
+    z: float = 0.0
+    candidates: list[np.ndarray] = field(default_factory=list)
+    plan_s: float = 0.0
+    frame_times_us: dict[str, list[int]] = field(default_factory=dict)
+
+    def debug_info(self) -> dict:
+        return {"ready": self.ready, "reason": self.reason, "command": self.command, "plan_s": self.plan_s,
+                "frame_times_us": self.frame_times_us, "candidates": len(self.candidates)}
+
+
+class LockedPlanner:
+    """A planner whose ``plan`` runs one call at a time (sessions share one model)."""
+
+    def __init__(self, planner):
+        self.planner, self._lock = planner, threading.Lock()
+        self.layout, self.params = planner.layout, planner.params
+
+    def plan(self, observation: dict) -> dict:
+        with self._lock:
+            return self.planner.plan(observation)
+
+
+class DriveSession:
+    def __init__(self, uuid: str, planner, cameras: list[CameraInfo] | None = None, random_seed: int = 0,
+                 scene_id: str = "", settings: SessionSettings | None = None):
+        if not uuid:
+            raise InvalidRequest("session_uuid is empty")
+        self.uuid, self.planner, self.random_seed, self.scene_id = uuid, planner, int(random_seed), scene_id
+        self.settings = settings or SessionSettings()
+        lay = planner.layout
+        self.dt_us = int(round(lay.dt * 1e6))
+        self.history_frames, self.history_steps = lay.history_frames, lay.history_steps
+        self.required = tuple(lay.cameras)
+        tol = self.settings.frame_tolerance_s
+        self.tolerance_us = int(round((lay.dt / 2 if tol is None else tol) * 1e6))
+        rate = self.settings.output_rate_hz
+        self.output_rate_hz = 1.0 / lay.dt if rate is None else float(rate)
+        if not self.output_rate_hz > 0:
+            raise InvalidRequest(f"output rate {self.output_rate_hz} Hz must be positive")
+
+        cameras = list(cameras) if cameras is not None else cameras_from_layout(lay)
+        ids = [c.logical_id for c in cameras]
+        if any(not i for i in ids):
+            raise InvalidRequest("a camera has an empty logical_id")
+        if len(set(ids)) != len(ids):
+            raise InvalidRequest(f"duplicate camera logical_id in {ids}")
+        missing = [c for c in self.required if c not in ids]
+        if missing:
+            raise InvalidRequest(f"the rollout lacks the planner's cameras {missing} (the planner needs "
+                                 f"{list(self.required)}; the rollout has {ids})")
+        self.cameras = {c.logical_id: c for c in cameras}
+        self._frames: dict[str, deque] = {c: deque(maxlen=self.settings.max_frames_per_camera) for c in self.required}
+        self._last_frame_us: dict[str, int] = {}
+        self._times: list[int] = []  # ego poses, time-ordered
+        self._poses: list[tuple[float, float, float, float]] = []  # x, y, z, yaw (local)
+        self._speed = 0.0
+        self.route: np.ndarray | None = None
+        self.route_time_us: int | None = None
+        self.command = "straight"
+        self.ground_truth: tuple[int, np.ndarray] | None = None
+        self.last_drive_us: int | None = None
+        self.drives = 0
+        self._lock = threading.RLock()
+
+    # ------------------------------------------------------------ inputs
+
+    def add_image(self, logical_id: str, image, frame_start_us: int, frame_end_us: int) -> None:
+        """One camera frame (encoded PNG/JPEG bytes or an (H, W, 3) uint8 array); its time is
+        ``frame_end_us``, which must grow strictly per camera."""
+        if logical_id not in self.cameras:
+            raise InvalidRequest(f"camera {logical_id!r} is not one of the session's cameras {list(self.cameras)}")
+        start, end = int(frame_start_us), int(frame_end_us)
+        if end < start:
+            raise InvalidRequest(f"{logical_id}: frame_end_us {end} is before frame_start_us {start}")
+        if isinstance(image, (bytes, bytearray, memoryview)):
+            image = bytes(image)
+            w, h = image_size(image)
+            if w * h > self.settings.max_image_pixels:
+                raise LimitExceeded(f"{logical_id}: image of {w}x{h} pixels exceeds the limit of "
+                                    f"{self.settings.max_image_pixels} pixels")
+            try:
+                decode_image(image)
+            except ValueError as e:
+                raise InvalidRequest(f"{logical_id}: {e}") from None
+        else:
+            image = np.asarray(image)
+            if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+                raise InvalidRequest(f"{logical_id}: an image array must be (H, W, 3) uint8, got "
+                                     f"{image.shape} {image.dtype}")
+        with self._lock:
+            last = self._last_frame_us.get(logical_id)
+            if last is not None and end <= last:
+                raise InvalidRequest(f"{logical_id}: out-of-order frame: frame_end_us {end} is not after "
+                                     f"the previous frame's {last}")
+            self._last_frame_us[logical_id] = end
+            if logical_id not in self._frames:  # a rollout camera the planner does not use
+                return
+            cache = self._frames[logical_id]
+            cache.append((end, image))
+            horizon = end - self.history_frames * self.dt_us - self.tolerance_us - int(self.settings.keep_margin_s * 1e6)
+            while len(cache) > 1 and cache[0][0] < horizon:
+                cache.popleft()
+
+    def add_egomotion(self, poses, linear_velocity=None, linear_acceleration=None, angular_velocity=None) -> None:
+        """Ego poses ``[(t_us, x, y, z, yaw), ...]`` in the local frame, strictly time-ordered; the
+        first may repeat the latest stored time (it replaces that pose), never go before it. The
+        velocities (rig frame, of the latest pose) are kept for the observation's ``speed``."""
+        rows = [tuple(p) for p in poses]
+        if not rows:
+            raise InvalidRequest("the ego trajectory has no poses")
+        if any(len(r) != 5 for r in rows):
+            raise InvalidRequest("each ego pose must be (t_us, x, y, z, yaw)")
+        times = [int(r[0]) for r in rows]
+        values = np.asarray([r[1:] for r in rows], np.float64)
+        if not np.isfinite(values).all():
+            raise InvalidRequest("the ego trajectory has non-finite values")
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise InvalidRequest(f"out-of-order ego poses: timestamps {times} are not strictly increasing")
+        with self._lock:
+            if self._times and times[0] < self._times[-1]:
+                raise InvalidRequest(f"out-of-order ego poses: timestamp {times[0]} is before the latest "
+                                     f"submitted pose's {self._times[-1]}")
+            if self._times and times[0] == self._times[-1]:
+                self._times.pop()
+                self._poses.pop()
+            self._times.extend(times)
+            self._poses.extend(tuple(float(v) for v in row) for row in values)
+            horizon = self._times[-1] - self.history_steps * self.dt_us - int(self.settings.keep_margin_s * 1e6)
+            drop = 0
+            while drop < len(self._times) - 2 and self._times[drop + 1] <= horizon:
+                drop += 1
+            del self._times[:drop], self._poses[:drop]
+            if linear_velocity is not None:
+                v = np.asarray(linear_velocity, np.float64)
+                if v.shape != (3,) or not np.isfinite(v).all():
+                    raise InvalidRequest("linear_velocity must be 3 finite numbers")
+                self._speed = float(np.hypot(v[0], v[1]))
+
+    def set_route(self, waypoints_rig, timestamp_us: int) -> None:
+        """The route: (K, 3) waypoints in the rig frame at ``timestamp_us`` (non-decreasing)."""
+        wp = np.asarray(waypoints_rig, np.float64)
+        if wp.size == 0:
+            wp = np.zeros((0, 3))
+        if wp.ndim != 2 or wp.shape[1] not in (2, 3):
+            raise InvalidRequest(f"route waypoints must be (K, 3), got {list(wp.shape)}")
+        if not np.isfinite(wp).all():
+            raise InvalidRequest("route waypoints have non-finite values")
+        with self._lock:
+            if self.route_time_us is not None and int(timestamp_us) < self.route_time_us:
+                raise InvalidRequest(f"out-of-order route: timestamp {timestamp_us} is before the previous "
+                                     f"route's {self.route_time_us}")
+            self.route, self.route_time_us = wp, int(timestamp_us)
+            command = command_from_route(wp) if len(wp) else None
+            if command is not None:
+                self.command = command
+
+    def set_ground_truth(self, trajectory_rig: np.ndarray, timestamp_us: int) -> None:
+        """The recording's ground-truth trajectory (rig frame), kept for debugging; the planner never
+        sees it."""
+        traj = np.asarray(trajectory_rig, np.float64)
+        if traj.size and not np.isfinite(traj).all():
+            raise InvalidRequest("ground-truth trajectory has non-finite values")
+        with self._lock:
+            self.ground_truth = (int(timestamp_us), traj)
+
+    # ------------------------------------------------------------ planning
+
+    def _select_frames(self, time_now_us: int):
+        """For each planner camera, the frames for k = H..0, or the reason they are missing."""
+        picked, times = {}, {}
+        for cam in self.required:
+            cache = [f for f in self._frames[cam] if f[0] <= time_now_us]
+            if not cache:
+                return None, None, f"waiting for camera frames: {cam} has no frame at or before {time_now_us} us"
+            stamps = np.asarray([f[0] for f in cache], np.int64)
+            picked[cam], times[cam] = [], []
+            for k in range(self.history_frames, -1, -1):
+                want = time_now_us - k * self.dt_us
+                i = int(np.argmin(np.abs(stamps - want)))
+                if abs(int(stamps[i]) - want) > self.tolerance_us:
+                    return None, None, (f"waiting for camera frames: {cam} has no frame within "
+                                        f"{self.tolerance_us / 1e3:.0f} ms of t-{k * self.dt_us / 1e6:g} s")
+                picked[cam].append(cache[i][1])
+                times[cam].append(int(stamps[i]))
+        images = [picked[cam][j] for j in range(self.history_frames + 1) for cam in self.required]
+        return images, times, ""
+
+    def _ego_history(self, time_now_us: int):
+        """(ego_history (P+1, 3), history_valid, current local pose (x, y, z, yaw), t_cur) or None."""
+        if not self._times or self._times[0] > time_now_us:
+            return None
+        t = np.asarray(self._times, np.float64)
+        p = np.asarray(self._poses, np.float64)
+        t_cur = float(min(time_now_us, self._times[-1]))
+        wanted = t_cur - self.dt_us * np.arange(self.history_steps, -1, -1, dtype=np.float64)
+        valid = wanted >= t[0]
+        yaw = np.unwrap(p[:, 3])
+        world = np.stack([np.interp(wanted, t, p[:, 0]), np.interp(wanted, t, p[:, 1]), np.interp(wanted, t, yaw)], 1)
+        current = (float(world[-1, 0]), float(world[-1, 1]), float(np.interp(t_cur, t, p[:, 2])),
+                   float(wrap_angle(world[-1, 2])))
+        hist = to_ego_frame(world, world[-1]).astype(np.float32)
+        hist[-1] = 0.0
+        return hist, valid, current, t_cur
+
+    def observation(self, time_now_us: int) -> tuple[dict | None, str, dict]:
+        """(the planner observation, "", extras) when ready, else (None, reason, {})."""
+        with self._lock:
+            ego = self._ego_history(int(time_now_us))
+            if ego is None:
+                return None, f"waiting for an ego pose at or before {time_now_us} us", {}
+            images, times, reason = self._select_frames(int(time_now_us))
+            if images is None:
+                return None, reason, {}
+            hist, valid, current, t_cur = ego
+            obs = {"images": images, "ego_history": hist, "history_valid": valid, "command": self.command,
+                   "speed": self._speed}
+            return obs, "", {"current": current, "t_cur_us": t_cur, "frame_times_us": times}
+
+    def drive(self, time_now_us: int, time_query_us: int | None = None) -> DrivePlan:
+        """Plan at ``time_now_us`` (non-decreasing across calls); an empty plan while not ready."""
+        now = int(time_now_us)
+        with self._lock:
+            if self.last_drive_us is not None and now < self.last_drive_us:
+                raise InvalidRequest(f"out-of-order drive: time_now_us {now} is before the previous drive's "
+                                     f"{self.last_drive_us}")
+            self.last_drive_us = now
+            self.drives += 1
+            obs, reason, extra = self.observation(now)
+            command = self.command
+            if obs is None:
+                return DrivePlan(False, reason, command, np.zeros((0, 4)))
+            start = time.perf_counter()
+            out = self.planner.plan(obs)
+            plan_s = time.perf_counter() - start
+        x, y, z, yaw = extra["current"]
+        taus, plan = resample_plan(out["plan"], self.dt_us / 1e6, self.output_rate_hz)
+        stamps = now + np.round(taus * 1e6)
+
+        def timed(ego_poses: np.ndarray) -> np.ndarray:
+            return np.column_stack([stamps, ego_to_local(ego_poses, (x, y, yaw))])
+
+        poses = np.vstack([[now, x, y, yaw], timed(plan)])
+        candidates = [timed(resample_plan(c, self.dt_us / 1e6, self.output_rate_hz)[1]) for c in out["candidates"]]
+        return DrivePlan(True, "", command, poses, z, candidates, plan_s, extra["frame_times_us"])
+
+
+class SessionRegistry:
+    """The open sessions of one server, by id (thread-safe)."""
+
+    def __init__(self, planner, settings: SessionSettings | None = None, max_sessions: int = 256):
+        self.planner, self.settings, self.max_sessions = planner, settings or SessionSettings(), max_sessions
+        self._sessions: dict[str, DriveSession] = {}
+        self._lock = threading.Lock()
+
+    def open(self, uuid: str, cameras: list[CameraInfo] | None, random_seed: int = 0, scene_id: str = "") -> DriveSession:
+        session = DriveSession(uuid, self.planner, cameras, random_seed, scene_id, self.settings)
+        with self._lock:
+            if uuid in self._sessions:
+                raise SessionExists(f"session {uuid!r} is already open")
+            if len(self._sessions) >= self.max_sessions:
+                raise LimitExceeded(f"{len(self._sessions)} sessions are open, the limit is {self.max_sessions}")
+            self._sessions[uuid] = session
+        return session
+
+    def get(self, uuid: str) -> DriveSession:
+        with self._lock:
+            session = self._sessions.get(uuid)
+        if session is None:
+            raise UnknownSession(f"no open session {uuid!r}")
+        return session
+
+    def close(self, uuid: str) -> DriveSession:
+        with self._lock:
+            session = self._sessions.pop(uuid, None)
+        if session is None:
+            raise UnknownSession(f"no open session {uuid!r}")
+        return session
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._sessions)
