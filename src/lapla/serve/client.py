@@ -204,6 +204,7 @@ class ServerProcess:
         self.returncode: int | None = None
         self._stderr = None
         self._reader: threading.Thread | None = None
+        self._stderr_text = ""
 
     @property
     def pid(self) -> int | None:
@@ -214,12 +215,15 @@ class ServerProcess:
                 "--port", str(self.requested_port), *self.extra_args]
 
     def stderr_tail(self, chars: int = 4000) -> str:
+        """The end of the server's stderr (kept after the process is gone)."""
         if self._stderr is None:
             return ""
         if not self._stderr.closed:
             self._stderr.flush()
-        text = Path(self._stderr.name).read_text(errors="replace")
-        return text[-chars:]
+        path = Path(self._stderr.name)
+        if path.is_file():
+            self._stderr_text = path.read_text(errors="replace")
+        return self._stderr_text[-chars:]
 
     def _read_stdout(self, ready: threading.Event) -> None:
         for line in self.proc.stdout:
@@ -288,4 +292,5 @@ class ServerProcess:
     def __exit__(self, *exc):
         self.stop()
         if self._stderr is not None:
+            self.stderr_tail()  # keep the text, remove the file
             Path(self._stderr.name).unlink(missing_ok=True)
