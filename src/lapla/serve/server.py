@@ -29,6 +29,7 @@ import json
 import logging
 import subprocess
 import threading
+import time
 import weakref
 from concurrent import futures
 from pathlib import Path
@@ -179,6 +180,7 @@ class EgodriverServicer(egodriver_pb2_grpc.EgodriverServiceServicer):
 
     @_rpc
     def drive(self, request, context):
+        start = time.perf_counter()
         session = self.registry.get(request.session_uuid)
         result = session.drive(request.time_now_us, request.time_query_us)
         response = egodriver_pb2.DriveResponse()
@@ -186,7 +188,8 @@ class EgodriverServicer(egodriver_pb2_grpc.EgodriverServiceServicer):
             response.trajectory.CopyFrom(trajectory_to_proto(result.poses, result.z))
             for cand in result.candidates:
                 response.debug_info.sampled_trajectories.append(trajectory_to_proto(cand, result.z))
-        info = {**result.debug_info(), "time_query_us": int(request.time_query_us)}
+        info = {**result.debug_info(), "time_query_us": int(request.time_query_us),
+                "handler_s": time.perf_counter() - start}  # the servicer's time, planner included
         response.debug_info.unstructured_debug_info = json.dumps(info, sort_keys=True).encode()
         return response
 
