@@ -121,9 +121,11 @@ stages:
           cache: false
 
   finetune:
-    cmd: python pipeline/finetune.py
+    cmd: python -m lapla.launch pipeline/finetune.py   # base.launcher: local | torchrun | deepspeed | slurm
     deps:
       - pipeline/finetune.py
+      - src/lapla/launch.py
+      - src/lapla/distributed
       - src/lapla/vla
       - src/lapla/prior/frozen.py
       - src/lapla/prior/rvq_vae.py
@@ -149,9 +151,11 @@ stages:
           cache: false
 
   finetune_ar_tokens:              # the AutoVLA-style baseline: same vla settings, variant ar_tokens
-    cmd: python pipeline/finetune.py --variant ar_tokens
+    cmd: python -m lapla.launch pipeline/finetune.py --variant ar_tokens
     deps:
       - pipeline/finetune.py
+      - src/lapla/launch.py
+      - src/lapla/distributed
       - src/lapla/vla
       - src/lapla/prior/frozen.py
       - src/lapla/prior/rvq_vae.py

@@ -40,9 +40,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         base, extract, freeze, params = (load_section(s) for s in ("base", "extract", "freeze", "vla"))
         params, stage = variant_params(params, args.variant)
+        from lapla.launch import resolve_device
         from lapla.vla.module import strategy_for
 
-        strategy_for(params)
+        device = resolve_device(base.device)
+        strategy_for(params, device)
     except (ParamsError, NotImplementedError) as e:  # bad params, or an unsupported combination
         print(f"finetune: {e}", file=sys.stderr)
         return 2
@@ -65,16 +67,25 @@ def main(argv: list[str] | None = None) -> int:
                   f"{getattr(lay, key)}: re-run extract", file=sys.stderr)
             return 2
     reports = Path(base.reports_dir) / stage
+    from lapla.distributed.env import broadcast_object, init_process_group, is_rank_zero
+
+    init_process_group(device)  # when launched externally: every rank, before rank 0 opens the run
+    if not is_rank_zero():  # train only: rank 0 alone opens the MLflow run and writes outs and reports
+        run_id = broadcast_object(None)
+        logger = MLFlowLogger(run_id=run_id, tracking_uri=tracking_uri(base.tracking_uri)) if run_id else None
+        fit_vla(params, layout, freeze.output, base.seed, logger=logger, accelerator=device)
+        return 0
     with stage_run(stage, base, {"base": base.model_dump(), "extract.layout": lay.model_dump(),
                                  "freeze.output": freeze.output, "vla": params.model_dump()}) as run:
+        broadcast_object(run.info.run_id)
         logger = MLFlowLogger(run_id=run.info.run_id, tracking_uri=tracking_uri(base.tracking_uri))
-        result = fit_vla(params, layout, freeze.output, base.seed, logger=logger)
+        result = fit_vla(params, layout, freeze.output, base.seed, logger=logger, accelerator=device)
         counts = result["counts"]
         mlflow.log_params({f"vla.parameters.{k}": v for k, v in counts.items()})
         metrics = {**camera_check(result, params, layout), "trainable_parameters": counts["trainable"],
                    "backbone_parameters": counts["backbone"], "train_seconds": result["train_seconds"],
                    "backbone_seconds": result["backbone_seconds"], "global_step": result["global_step"],
-                   "resumed": result["resumed"]}
+                   "resumed": result["resumed"], "world_size": result["world_size"]}
         export_planner(result, params, layout, params.output, metrics)
         metrics["planner_mb"] = sum(p.stat().st_size for p in Path(params.output).rglob("*") if p.is_file()) / 2**20
         metrics["checkpoint_mb"] = (Path(params.checkpoints) / "last.ckpt").stat().st_size / 2**20

@@ -39,11 +39,38 @@ class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+class SlurmParams(Section):
+    """``base.launcher: slurm``: the batch job ``sbatch --wait`` submits (see lapla.launch)."""
+
+    partition: str | None = None
+    account: str | None = None
+    time: str = "24:00:00"
+    cpus_per_task: PosInt = 8  # per node (one srun task per node starts torchrun)
+    extra: list[str] = []  # more sbatch options, e.g. ["--qos=high", "--exclusive"]
+
+
+class LaunchParams(Section):
+    """How ``python -m lapla.launch`` starts a training stage. Processes per node: ``vla.devices``.
+    MASTER_ADDR, MASTER_PORT and NODE_RANK in the environment win over the values here (they are
+    per-node facts; one params.yaml serves every node)."""
+
+    nnodes: PosInt = 1
+    node_rank: NonNegInt = 0
+    master_addr: str = "127.0.0.1"
+    master_port: int = Field(29500, ge=1024, le=65535)
+    hostfile: str | None = None  # deepspeed launcher: the hostfile of a multi-node run
+    visible_devices: str | None = None  # CUDA_VISIBLE_DEVICES / ASCEND_RT_VISIBLE_DEVICES, e.g. "0,1,2,3"
+    socket_ifname: str | None = None  # NCCL/HCCL/GLOO_SOCKET_IFNAME of a multi-node run, e.g. "ib0"
+    slurm: SlurmParams = SlurmParams()
+
+
 class BaseParams(Section):
     """Settings every stage shares."""
 
     seed: NonNegInt = 0
     device: Literal["cpu", "cuda", "npu", "auto"] = "cpu"
+    launcher: Literal["local", "torchrun", "deepspeed", "slurm"] = "local"  # training stages (lapla.launch)
+    launch: LaunchParams = LaunchParams()
     tracking_uri: str = "sqlite:///mlflow.db"  # MLFLOW_TRACKING_URI, when set, wins
     experiment: str = Field("lapla", min_length=1)
     data_dir: str = "data"

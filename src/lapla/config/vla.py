@@ -61,6 +61,7 @@ class TrainParams(Section):
     warmup_steps: NonNegInt = 20
     num_workers: NonNegInt = 0
     threads: NonNegInt = 0  # torch threads; 0 keeps torch's default
+    precision: Literal["32-true", "bf16-mixed", "bf16-true"] = "32-true"  # Lightning's; bf16 on GPUs/NPUs
     deterministic: bool = True
     val_every_epochs: PosInt = 1
     max_train_frames: NonNegInt = 0  # 0 = all (tests shrink it)

@@ -78,21 +78,34 @@ def encode_rows(rows: list[dict], backbone, image_size: int, history_steps: int,
 
 
 class EpochSampler(Sampler):
-    """Yields ``epoch * n + index`` keys: a (seed, epoch)-seeded permutation (or the identity)."""
+    """Yields ``epoch * n + index`` keys: a (seed, epoch)-seeded permutation (or the identity).
 
-    def __init__(self, n: int, seed: int, shuffle: bool):
+    With ``world > 1`` (DDP), rank ``rank`` takes every ``world``-th key of the same order, from its
+    rank on, so ``world`` ranks with per-rank batch ``b`` see together exactly the batches of one
+    process with batch ``world * b``. ``even`` (training) first drops the tail that would leave
+    the ranks with unequal step counts."""
+
+    def __init__(self, n: int, seed: int, shuffle: bool, rank: int = 0, world: int = 1, even: bool = False):
         self.n, self.seed, self.shuffle, self.epoch = n, seed, shuffle, 0
+        self.rank, self.world, self.even = rank, world, even
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
     def __len__(self):
-        return self.n
+        if self.world == 1:
+            return self.n
+        return self.n // self.world if self.even else len(range(self.rank, self.n, self.world))
 
     def __iter__(self):
         order = (torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed * 100_003 + self.epoch))
                  if self.shuffle else torch.arange(self.n))
-        return iter((self.epoch * self.n + order).tolist())
+        keys = self.epoch * self.n + order
+        if self.world > 1:
+            if self.even:
+                keys = keys[: (self.n // self.world) * self.world]
+            keys = keys[self.rank :: self.world]
+        return iter(keys.tolist())
 
 
 class VLADataset(Dataset):
@@ -140,18 +153,29 @@ def make_collate(pad_id: int):
 
 
 class VLADataModule(L.LightningDataModule):
-    """Train/val loaders over encoded frames (see :func:`encode_rows`)."""
+    """Train/val loaders over encoded frames (see :func:`encode_rows`). While a multi-process
+    Trainer fits, each rank's loaders hold its shard of the epoch (:class:`EpochSampler`; the
+    Trainer runs with ``use_distributed_sampler=False``); outside it they hold every frame."""
 
     def __init__(self, train: Encoded, val: Encoded, tokenizer, params, seed: int):
         super().__init__()
         self.train_enc, self.val_enc, self.tok, self.params, self.seed = train, val, tokenizer, params, seed
+        self.rank, self.world = 0, 1
+
+    def setup(self, stage: str) -> None:
+        if self.trainer is not None:
+            self.rank, self.world = self.trainer.global_rank, self.trainer.world_size
+
+    def teardown(self, stage: str) -> None:
+        self.rank, self.world = 0, 1
 
     def _loader(self, enc: Encoded, train: bool) -> DataLoader:
         t = self.params.train
         ds = VLADataset(enc, self.tok, self.seed, self.params.vqa_pairs, self.params.vqa_max_tokens,
                         with_vqa=train and self.params.uses_vqa)
         workers = t.num_workers
-        return DataLoader(ds, batch_size=t.batch_size, sampler=EpochSampler(len(ds), self.seed, shuffle=train),
+        sampler = EpochSampler(len(ds), self.seed, shuffle=train, rank=self.rank, world=self.world, even=train)
+        return DataLoader(ds, batch_size=t.batch_size, sampler=sampler,
                           drop_last=train and len(ds) >= t.batch_size, num_workers=workers,
                           persistent_workers=False, collate_fn=make_collate(self.tok.pad_token_id),
                           worker_init_fn=_seed_worker if workers else None)

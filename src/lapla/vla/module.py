@@ -122,7 +122,9 @@ class VLAModule(L.LightningModule):
         from lapla.vla.data import EpochSampler
 
         loader = self.trainer.train_dataloader
-        for s in (getattr(loader, "sampler", None), getattr(getattr(loader, "batch_sampler", None), "sampler", None)):
+        found = [getattr(loader, "sampler", None), getattr(getattr(loader, "batch_sampler", None), "sampler", None)]
+        found += [getattr(getattr(s, "dataset", None), "_sampler", None) for s in found]  # DistributedSamplerWrapper
+        for s in found:
             if isinstance(s, EpochSampler):
                 s.epoch = self.current_epoch
 
@@ -206,20 +208,45 @@ def check_supported(params) -> None:
 
 
 def strategy_for(params, accelerator: str = "cpu"):
+    """The Lightning strategy of ``vla.strategy`` on ``accelerator`` (cpu | cuda | npu); the comm
+    backend is the device's (gloo, NCCL, HCCL; see lapla.distributed.env.comm_backend)."""
+    import os
+
+    from lapla.distributed.env import comm_backend, processes
+
     check_supported(params)
-    if params.strategy == "deepspeed":  # ZeRO-2/3: Lightning's own strategy on CUDA, lapla's gloo one on CPU
+    devices, nodes = processes(params.devices)
+    if params.strategy == "deepspeed":  # ZeRO-2/3: Lightning's own on CUDA, lapla's on CPU (gloo) and NPU (HCCL)
+        if params.zero_stage == 3 and devices * nodes > 1:
+            raise NotImplementedError(
+                f"vla.zero_stage = 3 on {devices * nodes} processes: the planner export needs the full model on "
+                "rank 0 and ZeRO-3 leaves it partitioned; use vla.zero_stage = 2 (see docs/memory-plan.md)")
         if accelerator == "cuda":
+            os.environ.setdefault("DS_ACCELERATOR", "cuda")  # DeepSpeed's auto-detection tries NPU first
             from lightning.pytorch.strategies import DeepSpeedStrategy
 
-            return DeepSpeedStrategy(stage=params.zero_stage)
+            return DeepSpeedStrategy(stage=params.zero_stage, process_group_backend=comm_backend("cuda"))
+        if accelerator == "npu":
+            from lapla.distributed.npu import DeepSpeedNPUStrategy
+
+            return DeepSpeedNPUStrategy(stage=params.zero_stage, process_group_backend=comm_backend("npu"))
         from lapla.distributed import DeepSpeedCPUStrategy
 
         return DeepSpeedCPUStrategy(stage=params.zero_stage)
-    if params.devices > 1 or params.strategy == "ddp":
+    if params.devices > 1 or params.strategy == "ddp" or devices * nodes > 1:
         from lightning.pytorch.strategies import DDPStrategy
 
-        return DDPStrategy(process_group_backend="gloo")
+        return DDPStrategy(process_group_backend=comm_backend(accelerator))
     return "auto"
+
+
+def trainer_accelerator(accelerator: str):
+    """``Trainer(accelerator=...)``: "cpu" / "cuda", or lapla's NPUAccelerator (Lightning has none)."""
+    if accelerator == "npu":
+        from lapla.distributed.npu import NPUAccelerator
+
+        return NPUAccelerator()
+    return accelerator
 
 
 def prepare_checkpoints(directory: str | Path, expected_hash: str, log=print) -> Path | None:
@@ -282,26 +309,40 @@ def prepare_backbone(params, data_root: str, history_steps: int, future_steps: i
 
 
 def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(), log=print,
-            max_steps: int | None = None) -> dict:
-    """Train (or resume) and return everything export and reporting need."""
+            max_steps: int | None = None, accelerator: str = "cpu") -> dict:
+    """Train (or resume) and return everything export and reporting need.
+
+    ``accelerator``: cpu | cuda | npu. Launched externally (torchrun, DeepSpeed's launcher, SLURM;
+    see lapla.launch), the processes per node and nodes are the launcher's, the process group is
+    formed up front, rank 0 alone decides the resume and builds the tiny backbone (the others
+    wait, then load it), and only rank 0 writes checkpoint files."""
+    from lapla.distributed.env import broadcast_object, init_process_group, is_rank_zero, processes, rank_zero_first
     from lapla.prior.frozen import load_frozen
     from lapla.vla.data import VLADataModule, encode_rows, read_rows
 
     if params.train.threads:
         torch.set_num_threads(params.train.threads)
-    strategy = strategy_for(params)  # refuse unsupported strategies before any compute
+    strategy = strategy_for(params, accelerator)  # refuse unsupported strategies before any compute
+    devices, num_nodes = processes(params.devices)
+    grouped = init_process_group(accelerator)
+    if not is_rank_zero():
+        log = _quiet
     manifest = json.loads((Path(params.data) / "manifest.json").read_text())
     digest = manifest.get("dataset_digest", "")
     prior = load_frozen(prior_path)
     config = run_config(params, layout, seed, prior.artifact_sha256, digest)
     chash = config_hash(config)
     ckpt_dir = Path(params.checkpoints)
-    resume = prepare_checkpoints(ckpt_dir, chash, log=log)
+    if grouped:  # rank 0 decides (and clears another config's checkpoints), the others follow
+        resume = broadcast_object(prepare_checkpoints(ckpt_dir, chash, log=log) if is_rank_zero() else None)
+    else:
+        resume = prepare_checkpoints(ckpt_dir, chash, log=log)
     if resume is None:
         log(f"finetune: training from scratch (config {chash})")
     t0 = time.perf_counter()
-    backbone, tok, bdir, bspec = prepare_backbone(params, params.data, layout.history_steps, layout.future_steps,
-                                                  layout.dt, digest, log=log)
+    with rank_zero_first():  # rank 0 builds and saves the tiny backbone, the others then load it
+        backbone, tok, bdir, bspec = prepare_backbone(params, params.data, layout.history_steps,
+                                                      layout.future_steps, layout.dt, digest, log=log)
     t_backbone = time.perf_counter() - t0
     args = (backbone, params.backbone.image_size, layout.history_steps, layout.future_steps)
     train_rows = read_rows(params.data, "train", params.train.max_train_frames)
@@ -318,11 +359,19 @@ def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(
         f"{counts['trainable']:,} (LoRA {counts['lora']:,}); sequence {model.seq.to_dict()}")
     dm = VLADataModule(train_enc, val_enc, tok, params, seed)
     ckpt = LastCheckpoint(ckpt_dir / LAST)
-    trainer = L.Trainer(max_steps=max_steps or params.train.steps, accelerator="cpu", devices=params.devices,
+    precision, plugins = params.train.precision, []
+    if accelerator == "npu":  # MLflow's system metrics know no NPU; AMP autocasts on the NPU
+        from lapla.distributed.npu import NPUMemoryMonitor, mixed_precision_plugins
+
+        callbacks = [*callbacks, NPUMemoryMonitor()]
+        precision, plugins = mixed_precision_plugins(precision, strategy)
+    trainer = L.Trainer(max_steps=max_steps or params.train.steps, accelerator=trainer_accelerator(accelerator),
+                        devices=devices, num_nodes=num_nodes, precision=precision, plugins=plugins or None,
                         strategy=strategy, logger=logger or False, callbacks=[ckpt, *callbacks],
                         deterministic=params.train.deterministic, check_val_every_n_epoch=params.train.val_every_epochs,
                         num_sanity_val_steps=0, enable_model_summary=False, enable_progress_bar=False,
-                        log_every_n_steps=5, default_root_dir=str(ckpt_dir), enable_checkpointing=False)
+                        log_every_n_steps=5, default_root_dir=str(ckpt_dir), enable_checkpointing=False,
+                        use_distributed_sampler=False)  # VLADataModule shards the epoch (EpochSampler)
     t1 = time.perf_counter()
     trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume else None)
     train_seconds = time.perf_counter() - t1
@@ -331,8 +380,12 @@ def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(
             "prior_path": prior_path, "prior": prior, "config": config, "config_hash": chash,
             "val_enc": val_enc, "val_rows": val_rows, "datamodule": dm, "counts": counts,
             "train_seconds": train_seconds, "backbone_seconds": t_backbone, "resumed": resume is not None,
-            "global_step": trainer.global_step, "callback_metrics": {k: float(v) for k, v in
-                                                                      trainer.callback_metrics.items()}}
+            "global_step": trainer.global_step, "world_size": trainer.world_size,
+            "callback_metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
+
+
+def _quiet(*_args, **_kwargs) -> None:
+    """The log of ranks other than 0."""
 
 
 def build_module(params, layout, backbone, tok, prior, n_visual: int, seed: int, config: dict | None = None):
