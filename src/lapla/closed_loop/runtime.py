@@ -1,0 +1,291 @@
+"""The closed-loop runtime: MetaDrive + our camera rig + the AlpaSim-style calls to a planner server.
+
+One scenario (:func:`run_scenario`):
+
+1. A no-render MetaDrive env on the scenario's map (block string or count, map seed, traffic
+   density), IDM traffic, MetaDrive's own physics at 10 Hz (0.02 s x 5). The ego's policy is
+   :class:`HandoverPolicy`: MetaDrive's IDM expert until the runtime hands it an action.
+2. Every 0.1 s step the runtime reads the ego state and every traffic box, and scores the step
+   (:mod:`lapla.closed_loop.metrics`: contact from the boxes, off-road, progress on the route).
+3. With a planner (a :class:`PlannerLink` over a :class:`lapla.serve.client.DriverClient`), as
+   AlpaSim's runtime does: at each replanning step (``replan_hz``) it submits the camera frames
+   of the planner's rig, the ego poses since the last call (scenario-local frame = MetaDrive's
+   world frame, time-ordered, with the rig-frame velocity, acceleration and yaw rate), the route
+   (waypoints ahead along the navigation route, rig frame), then calls ``drive``. The views are
+   rendered only when the planner will read them: at the replanning steps and ``H x dt`` (0.5 s)
+   before each, which at the default 2 Hz is the previous replanning step (rendering all four
+   views every 0.1 s would only add frames the server never picks).
+4. The IDM expert drives the first ``warmup_s`` seconds (the scenario file's; the server needs
+   frames at t and t - 0.5 s and 2 s of egomotion) and keeps driving until the first ready plan;
+   from then on the :class:`~lapla.closed_loop.controller.Controller` tracks the latest plan at
+   every step. Without a planner the IDM expert drives the whole scenario (the reference row).
+
+Timing (the planner's FPS): a replan's end-to-end time covers the RPCs the runtime makes for it
+(its frames, egomotion, route and ``drive``); planner FPS = 1 / the mean over ready drives.
+``drive`` latencies (gRPC round trip) and the server's planner time (``plan_s``) are kept per
+call so that the report can give p50/p99 and the share of gRPC + serving overhead.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lapla.closed_loop import metrics
+from lapla.closed_loop.controller import Controller, Gains
+
+SIM_HZ = 10
+SIM_DT = 1.0 / SIM_HZ
+AGENT_RANGE_M = 75.0  # traffic further away is neither drawn nor scored
+# Route waypoints sent to the server: arc lengths ahead of the ego's projection onto the route,
+# shifted sideways so that the route passes through the ego (its lane, not the route's lane). The
+# server derives the command from the first waypoint >= 5 m away (|y| > 2 m: left / right).
+# Starting 50 m ahead reproduces MetaDrive's navigation command (the training data's) at 79 % of
+# the expert's 2 Hz steps on 10 maps of the pool, against 38 % for waypoints from 0 m every 5 m.
+ROUTE_AHEAD_M = tuple(float(d) for d in range(50, 151, 10))
+
+
+@dataclass(frozen=True)
+class RuntimeSettings:
+    warmup_s: float = 2.0
+    replan_hz: float = 2.0
+    gains: Gains = Gains()
+    route_ahead_m: tuple[float, ...] = ROUTE_AHEAD_M
+    gif: bool = False
+    gif_every: int = 2  # a GIF frame every this many steps
+    lane_line_width: float = 0.15
+    ready_grace_s: float = 2.0  # a planner not ready this long after the warm-up is an error
+
+    def __post_init__(self):
+        every = SIM_HZ / self.replan_hz
+        if self.replan_hz <= 0 or abs(every - round(every)) > 1e-6:
+            raise ValueError(f"replan_hz = {self.replan_hz}: must divide the simulator's {SIM_HZ} Hz")
+
+    @property
+    def replan_every(self) -> int:
+        return round(SIM_HZ / self.replan_hz)
+
+
+@dataclass
+class Rollout:
+    scenario_id: str
+    summary: dict
+    steps: dict
+    timing: dict
+    frames: list = field(default_factory=list)  # top-down RGB frames (settings.gif)
+
+
+def _install_handover():
+    from metadrive.policy.idm_policy import IDMPolicy
+
+    class HandoverPolicy(IDMPolicy):
+        """MetaDrive's IDM expert until ``override`` holds an action ([steering, throttle]); IDM
+        still runs every step so that its lane bookkeeping stays current."""
+
+        override = None
+
+        def act(self, *args, **kwargs):
+            action = super().act(*args, **kwargs)
+            if self.override is not None:
+                action = [float(self.override[0]), float(self.override[1])]
+                self.action_info["action"] = action
+            return action
+
+    return HandoverPolicy
+
+
+def make_env(scenario, steps: int):
+    from metadrive.engine.base_engine import BaseEngine
+    from metadrive.envs import MetaDriveEnv
+
+    BaseEngine.try_pull_asset = lambda self: None  # the no-render path needs no assets
+    return MetaDriveEnv(dict(
+        use_render=False, agent_policy=_install_handover(), start_seed=scenario.map_seed, num_scenarios=1,
+        traffic_density=scenario.traffic_density, map=scenario.map, horizon=steps + 10, out_of_road_done=False,
+        crash_vehicle_done=False, crash_object_done=False, crash_human_done=False, log_level=50))
+
+
+def route_polyline(env, spacing: float = 1.0) -> np.ndarray:
+    """World (N, 2) points along the navigation route: per road of the route, the lane with the
+    ego's start lane index (clipped to the road's lane count), sampled every ``spacing`` metres."""
+    nav = env.agent.navigation
+    graph = env.current_map.road_network.graph
+    index = env.agent.lane_index[2]
+    pts = []
+    for a, b in zip(nav.checkpoints[:-1], nav.checkpoints[1:]):
+        lanes = graph[a][b]
+        lane = lanes[min(index, len(lanes) - 1)]
+        s = np.linspace(0.0, lane.length, max(2, int(lane.length / spacing) + 1))
+        pts.extend(lane.position(si, 0.0) for si in s)
+    return np.asarray(pts, np.float64)[:, :2]
+
+
+def traffic_boxes(env) -> np.ndarray:
+    from lapla.data.sources.metadrive import traffic_boxes as boxes
+
+    return boxes(env)  # (K, 9): x, y, heading, length, width, vx, vy, category, height
+
+
+class PlannerLink:
+    """What the runtime needs to drive through a planner server: the client, the rollout's
+    cameras (the planner's rig, from its artifact) and a rig that renders them."""
+
+    def __init__(self, client, planner_dir):
+        import json
+        from pathlib import Path
+
+        from lapla.data.camera_rig import CameraRig, CameraSpec
+        from lapla.data.schema import Layout
+        from lapla.serve.client import cameras_from_layout
+
+        config = json.loads((Path(planner_dir) / "config.json").read_text())
+        self.layout = Layout.from_json(json.dumps(config["layout"]))
+        rig = self.layout.rig if isinstance(self.layout.rig, dict) else {}
+        missing = [c for c in self.layout.cameras if not isinstance(rig.get(c), dict) or "fov_deg" not in rig[c]]
+        if missing:
+            raise ValueError(f"{planner_dir}: the planner's layout does not describe cameras {missing}, so the "
+                             "closed loop cannot render them (a planner trained on the embedded simulator's rig has them)")
+        specs = [CameraSpec(name=c, width=int(rig[c]["width"]), height=int(rig[c]["height"]),
+                            fov_deg=float(rig[c]["fov_deg"]), x=float(rig[c]["x"]), y=float(rig[c]["y"]),
+                            z=float(rig[c]["z"]), yaw_deg=float(rig[c]["yaw_deg"]),
+                            pitch_deg=float(rig[c]["pitch_deg"])) for c in self.layout.cameras]
+        self.client, self.rig = client, CameraRig(specs)
+        self.names = list(self.layout.cameras)
+        self.cameras = cameras_from_layout(self.layout)
+        self.frame_offset_steps = round(self.layout.dt * SIM_HZ)
+        if abs(self.frame_offset_steps * SIM_DT - self.layout.dt) > 1e-6:
+            raise ValueError(f"the planner's dt {self.layout.dt} s is not a multiple of the simulator's {SIM_DT} s")
+
+
+def _rig_frame(vec_world, yaw):
+    c, s = np.cos(yaw), np.sin(yaw)
+    return c * vec_world[0] + s * vec_world[1], -s * vec_world[0] + c * vec_world[1]
+
+
+def run_scenario(scenario, settings: RuntimeSettings, link: PlannerLink | None = None, session_id: str | None = None,
+                 warmup_s: float | None = None) -> Rollout:
+    """Drive one scenario (the IDM expert when ``link`` is None) and score it."""
+    from lapla.data.images import encode_png
+    from lapla.data.sources.metadrive import ground_map
+
+    warmup_s = settings.warmup_s if warmup_s is None else warmup_s
+    n_steps = int(round(scenario.duration_s * SIM_HZ))
+    warmup_steps = int(round(warmup_s * SIM_HZ))
+    every = settings.replan_every
+    env = make_env(scenario, n_steps)
+    timing = {"drive_s": [], "plan_s": [], "replan_s": [], "render_s": 0.0, "sim_s": 0.0, "score_s": 0.0}
+    frames = []
+    try:
+        t0 = time.perf_counter()
+        env.reset(seed=scenario.map_seed)
+        policy = env.engine.get_policy(env.agent.id)
+        ground, polygons = ground_map(env, settings.lane_line_width) if (link or settings.gif) else (None, None)
+        if polygons is None:
+            polygons = [np.asarray(lane.polygon, np.float64)[:, :2]
+                        for lane in env.current_map.road_network.get_all_lanes()]
+        drivable = metrics.Drivable(polygons)
+        route = metrics.Route(route_polyline(env))
+        timing["reset_s"] = time.perf_counter() - t0
+        topdown = None
+        if settings.gif:
+            from lapla.closed_loop.gif import TopDown
+
+            topdown = TopDown()
+
+        controller = Controller(settings.gains, SIM_DT)
+        frame_steps = set()
+        if link is not None:
+            for k in range(warmup_steps - warmup_steps % every, n_steps + 1, every):
+                frame_steps.update(k - j * link.frame_offset_steps for j in range(link.layout.history_frames + 1))
+            link.client.start_session(session_id or scenario.id, random_seed=scenario.seed, scene_id=scenario.id,
+                                      cameras=link.cameras)
+        steps = {k: [] for k in ("t", "x", "y", "yaw", "speed", "progress", "on_route", "contact", "offroad")}
+        s_prev, last_sent, pending_s = 0.0, -1, 0.0
+        plan_xy, cand_xy, handover_t, command = None, [], None, ""
+        ego = env.agent
+        length, width = float(ego.LENGTH), float(ego.WIDTH)
+        prev_speed, prev_yaw = float(ego.speed), float(ego.heading_theta)
+        ended = "time"
+        for k in range(n_steps + 1):
+            t_us = k * 100_000
+            ts = time.perf_counter()
+            x, y = (float(v) for v in ego.position)
+            yaw, speed = float(ego.heading_theta), float(ego.speed)
+            traffic = traffic_boxes(env)
+            traffic = traffic[np.hypot(traffic[:, 0] - x, traffic[:, 1] - y) < AGENT_RANGE_M]
+            s_prev, dist = route.project((x, y), s_prev)
+            steps["t"].append(k * SIM_DT)
+            steps["x"].append(x), steps["y"].append(y), steps["yaw"].append(yaw), steps["speed"].append(speed)
+            steps["progress"].append(s_prev), steps["on_route"].append(dist < metrics.ROUTE_CORRIDOR_M)
+            steps["contact"].append(metrics.contact((x, y, yaw, length, width), traffic[:, :5]))
+            steps["offroad"].append(drivable.off_road(x, y, yaw, length, width))
+            timing["score_s"] += time.perf_counter() - ts
+            if k == n_steps or ended != "time":
+                break
+
+            if link is not None:
+                c = link.client
+                uuid = session_id or scenario.id
+                if k in frame_steps:
+                    tr = time.perf_counter()
+                    labels = link.rig.render(ground, (x, y, yaw), traffic[:, [0, 1, 2, 3, 4, 8]])
+                    images = {n: encode_png(rgb) for n, rgb in zip(link.names, link.rig.colorize(labels))}
+                    tc = time.perf_counter()
+                    timing["render_s"] += tc - tr
+                    c.submit_images(uuid, images, frame_start_us=t_us, frame_end_us=t_us)
+                    pending_s += time.perf_counter() - tc
+                if k % every == 0 and k >= warmup_steps:
+                    tc = time.perf_counter()
+                    lo = max(0, last_sent)
+                    yaw_rate = float(metrics.wrap(yaw - prev_yaw)) * SIM_HZ
+                    vx, vy = _rig_frame(ego.velocity, yaw)
+                    poses = [(round(steps["t"][i] * 1e6), steps["x"][i], steps["y"][i], 0.0, steps["yaw"][i])
+                             for i in range(lo, k + 1)]
+                    c.submit_egomotion(uuid, poses=poses, linear_velocity=(vx, vy, 0.0),
+                                       linear_acceleration=((speed - prev_speed) * SIM_HZ, speed * yaw_rate, 0.0),
+                                       angular_velocity=(0.0, 0.0, yaw_rate))
+                    last_sent = k
+                    waypoints = _to_rig(route.ahead(s_prev, (0.0, *settings.route_ahead_m)), (x, y, yaw))
+                    waypoints[:, 1] -= waypoints[0, 1]  # through the ego
+                    c.submit_route(uuid, waypoints_rig=waypoints[1:], timestamp_us=t_us)
+                    r = c.drive(uuid, time_now_us=t_us, time_query_us=t_us)
+                    e2e = pending_s + time.perf_counter() - tc
+                    pending_s = 0.0
+                    if len(r.poses) >= 2:
+                        controller.set_plan(r.poses)
+                        plan_xy, cand_xy, command = r.poses[:, 1:3], [cd[:, 1:3] for cd in r.candidates], r.command
+                        handover_t = k * SIM_DT if handover_t is None else handover_t
+                        timing["drive_s"].append(r.latency_s), timing["plan_s"].append(r.plan_s)
+                        timing["replan_s"].append(e2e)
+                    elif handover_t is None and k * SIM_DT > warmup_s + settings.ready_grace_s:
+                        raise RuntimeError(f"{scenario.id}: the planner server is still not ready "
+                                           f"{k * SIM_DT:.1f} s into the scenario: {r.reason}")
+                policy.override = controller.act(t_us, (x, y, yaw), speed) if controller.plan is not None else None
+            if topdown is not None and k % settings.gif_every == 0:
+                frames.append(topdown.draw(ground, (x, y, yaw, length, width), traffic, route.points, plan_xy,
+                                           cand_xy, f"{scenario.id} t={k * SIM_DT:4.1f}s v={speed:4.1f}m/s {command}",
+                                           steps["contact"][-1], steps["offroad"][-1]))
+            prev_speed, prev_yaw = speed, yaw
+            tsim = time.perf_counter()
+            _, _, terminated, truncated, info = env.step([0.0, 0.0])  # the policy (IDM or the handover) acts
+            timing["sim_s"] += time.perf_counter() - tsim
+            if terminated:  # MetaDrive ends an episode at the destination or on hitting a building
+                ended = "destination" if info.get("arrive_dest") else "building" if info.get("crash_building") else "ended"
+        if link is not None:
+            link.client.close_session(session_id or scenario.id)
+    finally:
+        env.close()
+    summary = metrics.summarize(steps, scenario.route_m, warmup_steps, SIM_DT)
+    summary["ended"] = ended
+    summary["handover_t"] = handover_t
+    summary["drives"] = len(timing["drive_s"])
+    return Rollout(scenario.id, summary, steps, timing, frames)
+
+
+def _to_rig(points_world: np.ndarray, pose) -> np.ndarray:
+    x, y, yaw = pose
+    c, s = np.cos(yaw), np.sin(yaw)
+    dx, dy = points_world[:, 0] - x, points_world[:, 1] - y
+    return np.c_[c * dx + s * dy, -s * dx + c * dy, np.zeros(len(points_world))]
