@@ -18,12 +18,11 @@ def main() -> int:
     base, extract, params = sections_or_exit("prior", "base", "extract", "prior")
 
     import mlflow
-    from lightning.pytorch.loggers import MLFlowLogger
 
     from lapla.io import atomic_file
     from lapla.prior import train
     from lapla.prior.frozen import save_prior
-    from lapla.tracking import stage_run, tracking_uri
+    from lapla.tracking import lightning_logger, stage_run
 
     lay = extract.layout
     reports = Path(base.reports_dir) / "prior"
@@ -33,7 +32,7 @@ def main() -> int:
                                    params.train.val_windows, base.seed)
         mlflow.log_params({"prior.corpus.train_windows": len(corpus.train), "prior.corpus.val_windows": len(corpus.val)})
         config = train.prior_config(params, lay.history_steps, lay.future_steps, lay.dt)
-        logger = MLFlowLogger(run_id=run.info.run_id, tracking_uri=tracking_uri(base.tracking_uri))
+        logger = lightning_logger(run)  # async + buffered: a tracking outage never stops training
         module, final = train.fit_prior(config, corpus, params.train, base.seed, logger=logger)
         save_prior(module.model, params.output)
         mlflow.log_metrics({f"prior/{k}": float(v) for k, v in final.items()})

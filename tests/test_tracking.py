@@ -95,7 +95,8 @@ def test_stage_run_local_store(project):
         mlflow.log_metric("m", 1.5)
         mlflow.log_text("hello", "note.txt")
     record = json.loads((root / "reports" / "extract" / "mlflow_run.json").read_text())
-    assert set(record) == {"run_id", "experiment_id", "tracking_uri"}
+    assert set(record) == {"run_id", "experiment_id", "parent_run_id", "tracking_uri"}
+    assert record["parent_run_id"] is None  # not run by DVC: no pipeline parent
     assert record["run_id"] == run.info.run_id
     assert (root / "mlflow.db").is_file()
     client = local_client(root)

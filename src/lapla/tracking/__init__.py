@@ -1,10 +1,15 @@
-"""The one MLflow helper every stage uses: where to log, one run per stage, flat params.
+"""The one MLflow helper every stage uses: where to log, one run per stage (nested under one parent
+run per pipeline execution), flat params, lineage tags from DVC, resilient training-loop logging.
 
 Tracking URI: ``MLFLOW_TRACKING_URI`` when set (a team server or database), else
 ``base.tracking_uri`` from params.yaml. A relative SQLite path (the default
 ``sqlite:///mlflow.db``) is anchored at the project root, which is ``DVC_ROOT`` when DVC runs the
 stage (``dvc exp run`` executes in a temporary copy but sets ``DVC_ROOT`` to the real repository)
 or the current directory otherwise; artifacts of such a local store go to ``<root>/mlartifacts``.
+
+See :func:`stage_run` for what each stage's run carries, :mod:`lapla.tracking.pipeline` for the
+parent run, :mod:`lapla.tracking.lineage` for the DVC tags, :mod:`lapla.tracking.logger` for the
+outage behaviour, :mod:`lapla.tracking.registry` and :mod:`lapla.tracking.promote` for the registry.
 """
 
 from __future__ import annotations
@@ -77,25 +82,143 @@ def git_tags() -> dict[str, str]:
     return {"mlflow.source.git.commit": commit, "lapla.git_dirty": str(bool(dirty)).lower()}
 
 
+def dvc_env_tags() -> dict[str, str]:
+    """``dvc.dvc_exp_name`` / ``dvc.dvc_exp_baseline_rev`` under ``dvc exp run``."""
+    return {f"dvc.{var.lower()}": os.environ[var] for var in ("DVC_EXP_NAME", "DVC_EXP_BASELINE_REV")
+            if os.environ.get(var)}
+
+
+class TrackingUnavailable(RuntimeError):
+    """The tracking server or database does not answer."""
+
+
+def redact(uri: str) -> str:
+    """``uri`` without a password (for messages and records)."""
+    from urllib.parse import urlsplit, urlunsplit
+
+    parts = urlsplit(uri)
+    if parts.password:
+        netloc = f"{parts.username}:***@{parts.hostname}" + (f":{parts.port}" if parts.port else "")
+        return urlunsplit(parts._replace(netloc=netloc))
+    return uri
+
+
+def check_reachable(uri: str, timeout: float = 5.0) -> None:
+    """Raise :class:`TrackingUnavailable` (naming ``uri``) when the tracking server (http/https)
+    or database (postgresql/mysql/mssql) does not answer within ``timeout`` seconds. Any HTTP
+    answer counts as reachable; a local SQLite or file store always is."""
+    scheme = uri.split("://", 1)[0].split("+", 1)[0] if "://" in uri else ""
+    if scheme in ("http", "https"):
+        import requests
+
+        try:
+            requests.get(uri.rstrip("/") + "/health", timeout=timeout)
+        except requests.RequestException as e:
+            reason = type(e).__name__ if not e.args else str(e.args[0])[:300]
+            raise TrackingUnavailable(f"the MLflow tracking server {redact(uri)} is unreachable ({reason}); start it, "
+                                      "or point MLFLOW_TRACKING_URI / base.tracking_uri elsewhere") from None
+    elif scheme in ("postgresql", "mysql", "mssql"):
+        import sqlalchemy
+
+        args = {"connect_timeout": max(1, int(timeout))} if scheme in ("postgresql", "mysql") else {}
+        engine = sqlalchemy.create_engine(uri, connect_args=args)
+        try:
+            with engine.connect():
+                pass
+        except sqlalchemy.exc.SQLAlchemyError as e:
+            reason = str(getattr(e, "orig", None) or e).strip().splitlines()[0][:300]
+            raise TrackingUnavailable(f"the MLflow backend store {redact(uri)} is unreachable ({reason})") from None
+        finally:
+            engine.dispose()
+
+
+def _pipeline_params() -> dict[str, str]:
+    from lapla.config import ParamsError, read_params
+
+    try:
+        return flatten(read_params())
+    except ParamsError:
+        return {}
+
+
 @contextlib.contextmanager
 def stage_run(stage: str, base, params: Mapping, record_dir: str | Path | None = None,
               run_name: str | None = None) -> Iterator[mlflow.ActiveRun]:
-    """Open the MLflow run of one stage, log its params flat, and record the run in
-    ``<record_dir>/mlflow_run.json`` (default ``reports/<stage>``) when the stage succeeds."""
+    """Open the MLflow run of one stage and yield it (the active run).
+
+    The run: params flat with their params.yaml key paths; system metrics on; tags
+    ``lapla.stage``, ``dvc.stage`` (DVC's address, ``DVC_STAGE``), git commit and dirty flag,
+    ``dvc.dvc_exp_name`` / ``dvc.dvc_exp_baseline_rev``, and, in a DVC project, the lineage:
+    ``dvc.deps.<path>`` (md5 at start), ``lapla.params_sha256``, ``dvc.outs.<path>`` (md5 at the
+    end), with the data deps (and DVC-cached outs) logged as datasets whose digest is the md5. Under
+    DVC it is the child of the pipeline execution's parent run (:mod:`lapla.tracking.pipeline`).
+    When the stage succeeds, ``<record_dir>/mlflow_run.json`` (default ``reports/<stage>``) records
+    the run id, experiment id, parent run id and the tracking URI as configured. A tracking server
+    or database that does not answer at the start exits at once with a message naming the URI."""
+    from mlflow.entities import RunTag
+    from mlflow.tracking import MlflowClient
+
+    from lapla.tracking import lineage as lin
+    from lapla.tracking import logger, pipeline
+
     configured = os.environ.get("MLFLOW_TRACKING_URI") or base.tracking_uri  # before set_tracking_uri exports it
     uri = tracking_uri(base.tracking_uri)
+    try:
+        check_reachable(uri)
+    except TrackingUnavailable as e:
+        raise SystemExit(f"{stage}: {e}") from None
     experiment_id = ensure_experiment(base.experiment, uri)
-    tags = {"lapla.stage": stage, **git_tags()}
-    for var in ("DVC_EXP_NAME", "DVC_EXP_BASELINE_REV"):
-        if os.environ.get(var):
-            tags[f"dvc.{var.lower()}"] = os.environ[var]
-    with mlflow.start_run(experiment_id=experiment_id, run_name=run_name or stage, tags=tags) as run:
-        flat = flatten(params)
-        items = list(flat.items())
-        for i in range(0, len(items), 100):  # the REST API takes at most 100 params a call
-            mlflow.log_params(dict(items[i : i + 100]))
-        yield run
-    out = Path(record_dir or Path(base.reports_dir) / stage) / "mlflow_run.json"
-    with atomic_file(out) as f:
-        # the URI as configured (relative for the local store), not this machine's absolute path
-        json.dump({"run_id": run.info.run_id, "experiment_id": experiment_id, "tracking_uri": configured}, f, indent=2)
+    client = MlflowClient(uri)
+    addressing = os.environ.get("DVC_STAGE") or stage
+    common = {**git_tags(), **dvc_env_tags()}
+    rev = common.get("mlflow.source.git.commit")
+    lineage = lin.stage_lineage(addressing)
+    parent_id = None
+    found = pipeline.pipeline_key()
+    if found:
+        parent_id = pipeline.open_parent(client, experiment_id, *found, common, _pipeline_params())
+        pipeline.verify_children(client, experiment_id, parent_id)
+    tags = {"lapla.stage": stage, "dvc.stage": addressing, **common}
+    tags.update(lineage.start_tags() if lineage else {"lapla.lineage": "none: not a stage of a DVC project here"})
+    ok = False
+    try:
+        with mlflow.start_run(experiment_id=experiment_id, run_name=run_name or stage, tags=tags,
+                              parent_run_id=parent_id, log_system_metrics=True) as run:
+            items = list(flatten(params).items())
+            for i in range(0, len(items), 100):  # the REST API takes at most 100 params a call
+                mlflow.log_params(dict(items[i : i + 100]))
+            if lineage and lineage.deps:
+                client.log_inputs(run.info.run_id, datasets=lin.dataset_inputs(lineage.deps, "dvc.dep", rev))
+            try:
+                yield run
+            finally:
+                logger.drain()  # every training-loop batch lands before the run ends
+        out = Path(record_dir or Path(base.reports_dir) / stage) / "mlflow_run.json"
+        with atomic_file(out) as f:
+            # the URI as configured (relative for the local store), not this machine's absolute path
+            json.dump({"run_id": run.info.run_id, "experiment_id": experiment_id, "parent_run_id": parent_id,
+                       "tracking_uri": redact(configured)}, f, indent=2)
+        if lineage:
+            outs = lineage.outs()
+            client.log_batch(run.info.run_id, tags=[RunTag(f"dvc.outs.{p}", md5) for p, md5 in sorted(outs.items())])
+            cached = {p: outs[p] for p in lineage.cached_outs if p in outs}
+            if cached:
+                client.log_inputs(run.info.run_id, datasets=lin.dataset_inputs(cached, "dvc.out", rev))
+        ok = True
+    finally:
+        if lineage:
+            lineage.close()
+        if parent_id:
+            try:
+                pipeline.stage_done(client, parent_id, addressing, lineage.stages if lineage else [], ok)
+            except Exception:  # noqa: BLE001 - never hide the stage's own error behind this one
+                if ok:
+                    raise
+
+
+def lightning_logger(run, tracking_uri: str | None = None):
+    """Lightning's MLFlowLogger on the stage's run, asynchronous and buffered (see
+    :mod:`lapla.tracking.logger`)."""
+    from lapla.tracking.logger import lightning_logger as make
+
+    return make(run, tracking_uri)
