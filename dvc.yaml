@@ -206,6 +206,41 @@ stages:
       - reports/eval_open/bev:
           cache: false
 
+  register:                        # lapla-planner version @candidate, after both evaluations
+    cmd: python pipeline/register.py
+    deps:
+      - pipeline/register.py
+      - src/lapla/tracking
+      - src/lapla/config/__init__.py
+      - src/lapla/config/register.py
+      - models/planner
+      - reports/eval_open/metrics.json
+      - reports/eval_closed/metrics.json
+    params:
+      - register
+    metrics:
+      - reports/register/candidate.json:
+          cache: false
+      - reports/register/mlflow_run.json:
+          cache: false
+
+  promote:                         # the last stage: @champion moves only when the gates pass
+    cmd: python pipeline/promote.py
+    deps:
+      - pipeline/promote.py
+      - src/lapla/tracking/promote.py
+      - src/lapla/config/__init__.py
+      - src/lapla/config/promote.py
+      - src/lapla/config/register.py
+      - reports/register/candidate.json
+    params:
+      - promote
+    metrics:
+      - reports/register/decision.json:
+          cache: false
+      - reports/promote/mlflow_run.json:
+          cache: false
+
 plots:
   - prior held-out ADE/FDE (m):
       x: step

@@ -118,3 +118,23 @@ eval_open:                         # open-loop L2 / collision, ST-P3 and UniAD c
   blank_cameras: true              # also score the planner with black camera views: the camera-use check
   plot_frames: 6
   output: reports/eval_open
+
+register:                          # a lapla-planner version per evaluated planner (alias `candidate`)
+  planner: models/planner          # its artifact: the exported planner (large weights stay in DVC)
+  eval_open: reports/eval_open/metrics.json
+  eval_closed: reports/eval_closed/metrics.json
+  registered_model: lapla-planner
+  alias: candidate
+  output: reports/register         # candidate.json: the version this run registered
+
+promote:                           # the champion gate (promote stage and `lapla promote`)
+  registered_model: lapla-planner
+  candidate: reports/register/candidate.json
+  candidate_alias: candidate
+  champion_alias: champion
+  gates:
+    sr_margin: 0.0                 # closed-loop success rate >= champion's + margin (percentage points)
+    max_fault_collision_rate: 10.0 # closed-loop fault-collision rate <= limit (%)
+    max_open_l2_3s: 3.0            # open-loop UniAD L2 at 3 s <= limit (m)
+  dry_run: false                   # true: judge and write the decision, move no alias
+  decision: reports/register/decision.json

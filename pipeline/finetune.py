@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from lapla.data.shards import read_layout
     from lapla.io import atomic_file
-    from lapla.tracking import stage_run, tracking_uri
+    from lapla.tracking import lightning_logger, stage_run, tracking_uri
     from lapla.vla.module import camera_check, fit_vla
     from lapla.vla.planner import export_planner
 
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     with stage_run(stage, base, {"base": base.model_dump(), "extract.layout": lay.model_dump(),
                                  "freeze.output": freeze.output, "vla": params.model_dump()}) as run:
         broadcast_object(run.info.run_id)
-        logger = MLFlowLogger(run_id=run.info.run_id, tracking_uri=tracking_uri(base.tracking_uri))
+        logger = lightning_logger(run)  # async + buffered: a tracking outage never stops training
         result = fit_vla(params, layout, freeze.output, base.seed, logger=logger, accelerator=device)
         counts = result["counts"]
         mlflow.log_params({f"vla.parameters.{k}": v for k, v in counts.items()})

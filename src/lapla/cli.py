@@ -4,6 +4,7 @@
     lapla params profile configs/profiles/NAME.yaml   (overrides for `dvc exp run -S`)
     lapla prior reconstruct --prior PATH_OR_MODELS_URI --input traj.npy --output recon.npy
     lapla eval metrics --input FILE.npz --output FILE.json   (see lapla.eval.metrics_cli)
+    lapla promote [--model lapla-planner] [--version N] [--rollback] [--dry-run]   (lapla.tracking.promote)
     lapla serve --planner PATH_OR_MODELS_URI [--host 127.0.0.1] [--port 6789]   (see lapla.serve.server)
 
 ``prior reconstruct`` reads ``[N, L, 3]`` poses (x, y, heading; metres, radians) in an ego frame,
@@ -141,6 +142,12 @@ def _eval_metrics(args) -> int:
     return run(args.input, args.output)
 
 
+def _promote(args) -> int:
+    from lapla.tracking.promote import cli
+
+    return cli(args)
+
+
 def _set_tracking(params_path: str) -> None:
     import os
 
@@ -199,6 +206,14 @@ def main(argv: list[str] | None = None) -> int:
     srv.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     srv.add_argument("--params", default="params.yaml", help="for base.tracking_uri when resolving models:/ URIs")
     srv.set_defaults(func=_serve)
+
+    pro = sub.add_parser("promote", help="move lapla-planner@champion to a version when the gates pass (or roll back)")
+    pro.add_argument("--model", default=None, help="registered model (default promote.registered_model)")
+    pro.add_argument("--version", type=int, default=None, help="the version to judge (default: the @candidate one)")
+    pro.add_argument("--rollback", action="store_true", help="restore the previous champion")
+    pro.add_argument("--dry-run", action="store_true", help="judge and write the decision, move nothing")
+    pro.add_argument("--params", default="params.yaml", help="for the gates (promote) and base.tracking_uri")
+    pro.set_defaults(func=_promote)
 
     args = parser.parse_args(argv)
     return args.func(args)
