@@ -157,6 +157,9 @@ def test_output_rate_resamples_the_plan(planner):
     ego = to_ego_frame(r.poses[1:, 1:], cur)
     np.testing.assert_allclose(ego[1::2], planner.plan_ego, atol=1e-5)  # every other one is a plan step
     np.testing.assert_allclose(ego[0, :2], planner.plan_ego[0, :2] / 2, atol=1e-5)  # halfway to the first
+    assert [c.shape for c in r.candidates] == [(12, 4)] * 2
+    np.testing.assert_array_equal(r.candidates[0], r.poses[1:])  # candidate 0 is the plan itself here
+    np.testing.assert_allclose(to_ego_frame(r.candidates[1][1::2, 1:], cur)[:, 1], planner.plan_ego[:, 1] + 1, atol=1e-5)
     t, p = resample_plan(planner.plan_ego, 0.5, 2.0)
     np.testing.assert_array_equal(p, planner.plan_ego)
     np.testing.assert_array_equal(t, 0.5 * np.arange(1, 7))

@@ -105,11 +105,16 @@ def camera_to_proto(cam: CameraInfo):
 
 def trajectory_to_proto(poses: np.ndarray, z: float = 0.0):
     """(K, 4) [t_us, x, y, yaw] -> common.Trajectory (planar poses at height ``z``)."""
+    rows = np.asarray(poses, np.float64).reshape(-1, 4)
     out = common_pb2.Trajectory()
-    for t, x, y, yaw in np.asarray(poses, np.float64):
-        w, qx, qy, qz = quat_from_yaw(float(yaw))
-        out.poses.add(timestamp_us=int(round(t)),
-                      pose=common_pb2.Pose(vec=common_pb2.Vec3(x=x, y=y, z=z), quat=common_pb2.Quat(w=w, x=qx, y=qy, z=qz)))
+    half = rows[:, 3] / 2
+    for t, x, y, w, qz in zip(np.round(rows[:, 0]).astype(np.int64).tolist(), rows[:, 1].tolist(), rows[:, 2].tolist(),
+                              np.cos(half).tolist(), np.sin(half).tolist()):
+        p = out.poses.add()
+        p.timestamp_us = t
+        v, q = p.pose.vec, p.pose.quat
+        v.x, v.y, v.z = x, y, z
+        q.w, q.z = w, qz
     return out
 
 

@@ -96,32 +96,34 @@ def command_from_route(waypoints_rig, lookahead_m: float = LOOKAHEAD_M, lateral_
 
 
 def ego_to_local(poses_ego: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
-    """(N, 3) poses (x, y, heading) in the ego frame of ``origin`` (local x, y, yaw) -> local frame."""
+    """(..., 3) poses (x, y, heading) in the ego frame of ``origin`` (local x, y, yaw) -> local frame."""
     p = np.asarray(poses_ego, np.float64)
     ox, oy, oh = origin
     c, s = math.cos(oh), math.sin(oh)
     out = np.empty_like(p)
-    out[:, 0] = ox + c * p[:, 0] - s * p[:, 1]
-    out[:, 1] = oy + s * p[:, 0] + c * p[:, 1]
-    out[:, 2] = wrap_angle(oh + p[:, 2])
+    out[..., 0] = ox + c * p[..., 0] - s * p[..., 1]
+    out[..., 1] = oy + s * p[..., 0] + c * p[..., 1]
+    out[..., 2] = wrap_angle(oh + p[..., 2])
     return out
 
 
 def resample_plan(plan: np.ndarray, dt: float, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 3) ego-frame waypoints at ``dt, 2 dt, ..`` -> (times_s, poses) at ``j / rate_hz``,
-    j = 1.. up to the plan's horizon, linearly interpolated from the origin (heading unwrapped)."""
+    """(..., T, 3) ego-frame waypoints at ``dt, 2 dt, ..`` -> (times_s, poses (..., T', 3)) at
+    ``j / rate_hz``, j = 1.. up to the plan's horizon, linearly interpolated from the origin
+    (heading unwrapped)."""
     plan = np.asarray(plan, np.float64)
-    taus = dt * np.arange(1, len(plan) + 1)
+    steps = plan.shape[-2]
+    taus = dt * np.arange(1, steps + 1)
     if abs(rate_hz * dt - 1.0) < 1e-9:
         return taus, plan
-    n = int(math.floor(len(plan) * dt * rate_hz + 1e-9))
+    n = int(math.floor(steps * dt * rate_hz + 1e-9))
     new = np.arange(1, n + 1) / rate_hz
     knots = np.r_[0.0, taus]
-    full = np.vstack([np.zeros(3), plan])
-    heading = np.unwrap(full[:, 2])
-    out = np.stack([np.interp(new, knots, full[:, 0]), np.interp(new, knots, full[:, 1]),
-                    wrap_angle(np.interp(new, knots, heading))], axis=1)
-    return new, out
+    full = np.concatenate([np.zeros(plan.shape[:-2] + (1, 3)), plan], axis=-2).reshape(-1, steps + 1, 3)
+    full[..., 2] = np.unwrap(full[..., 2], axis=-1)
+    out = np.stack([np.stack([np.interp(new, knots, f[:, i]) for i in range(3)], 1) for f in full])
+    out[..., 2] = wrap_angle(out[..., 2])
+    return new, out.reshape(plan.shape[:-2] + (n, 3))
 
 
 # ---------------------------------------------------------------- cameras
@@ -434,11 +436,13 @@ class DriveSession:
         taus, plan = resample_plan(out["plan"], self.dt_us / 1e6, self.output_rate_hz)
         stamps = now + np.round(taus * 1e6)
 
-        def timed(ego_poses: np.ndarray) -> np.ndarray:
-            return np.column_stack([stamps, ego_to_local(ego_poses, (x, y, yaw))])
+        def timed(ego_poses: np.ndarray) -> np.ndarray:  # (..., K, 3) ego -> (..., K, 4) [t_us, x, y, yaw] local
+            local = ego_to_local(ego_poses, (x, y, yaw))
+            return np.concatenate([np.broadcast_to(stamps[:, None], local.shape[:-1] + (1,)), local], axis=-1)
 
         poses = np.vstack([[now, x, y, yaw], timed(plan)])
-        candidates = [timed(resample_plan(c, self.dt_us / 1e6, self.output_rate_hz)[1]) for c in out["candidates"]]
+        cands = timed(resample_plan(np.asarray(out["candidates"]), self.dt_us / 1e6, self.output_rate_hz)[1])
+        candidates = list(cands)
         return DrivePlan(True, "", command, poses, z, candidates, plan_s, extra["frame_times_us"])
 
 
