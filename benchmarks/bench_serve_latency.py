@@ -67,7 +67,7 @@ def in_process(planner, steps, warmup: int) -> dict:
             assert r.ready, r.reason
             drive_ms.append(elapsed * 1e3)
             plan_ms.append(r.plan_s * 1e3)
-    return {"drive_ms": stats(drive_ms), "plan_ms": stats(plan_ms)}
+    return {"drive_ms": stats(drive_ms), "plan_ms": stats(plan_ms), "candidates": len(r.candidates)}
 
 
 def over_grpc(planner_path: str, layout, steps, warmup: int) -> dict:
@@ -114,7 +114,7 @@ def main() -> None:
     local = in_process(planner, steps, args.warmup)
     remote = over_grpc(args.planner, planner.layout, steps, args.warmup)
     lay = planner.layout
-    print(f"planner {args.planner} ({planner.params.variant}, N = {planner.params.candidates}, "
+    print(f"planner {args.planner} ({planner.params.variant}, {local['candidates']} candidates, "
           f"{len(lay.cameras)} cameras x {lay.history_frames + 1} frames of {lay.image_width}x{lay.image_height}), "
           f"{args.runs} drive calls after {args.warmup} warm-up, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}")
     print(f"{'':<34} {'p50':>8} {'p99':>8}  (ms)")
