@@ -9,7 +9,7 @@ DEBIAN_PACKAGES := libgl1 libglib2.0-0
 export OMP_NUM_THREADS ?= 1
 export MLFLOW_DISABLE_TELEMETRY := true
 
-.PHONY: install system-deps repro test ui exp lock clean-venv
+.PHONY: install system-deps repro test ui exp lock clean-venv bench
 
 install: system-deps $(STAMP)
 
@@ -41,6 +41,10 @@ exp: install
 	$(VENV)/bin/lapla params profile $(PROFILE) > .dvc/tmp/profile.args
 	xargs -a .dvc/tmp/profile.args -d '\n' printf -- '-S\n%s\n' | \
 	  PATH=$(abspath $(VENV))/bin:$$PATH xargs -d '\n' dvc exp run $(EXP_ARGS)
+
+# Benchmarks (see README "Benchmarks"): reports/bench/*.json, table.md, and the README's table.
+bench: install
+	PATH=$(abspath $(VENV))/bin:$$PATH $(PY) benchmarks/run.py --readme $(BENCH_ARGS)
 
 ui: install
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(abspath mlflow.db) --host 127.0.0.1 --port 5000

@@ -1,30 +1,30 @@
-"""Time :class:`lapla.data.camera_rig.CameraRig` on a synthetic town, on one core.
+"""Camera-rig render time per step, four views, on a synthetic town, on one core (item 6).
 
 A grid of two-lane roads (7 m wide, every 60 m, with edge and centre lines) over a square town,
-vehicles scattered on the roads, the ego on a road; the default four-camera rig. Prints the median
-milliseconds per frame (all four views), the ground-only part, the number of vehicles within
-``max_range``, and one JSON line with the same figures.
+vehicles scattered in the lanes, the ego driving along a road; the default four-camera rig at the
+layout's image size (params.yaml ``extract.layout``, 128 x 128). Per step (all four views):
+``render`` (the semantic labels: what the closed loop and the extract stage draw), the same
+without vehicles (the ground part), and ``render + colorize + PNG`` (what a step sends to the
+planner server). Also the one-off ground-map rasterisation of the town.
 
-    OMP_NUM_THREADS=1 PYTHONPATH=src python benchmarks/bench_camera_rig.py --repeats 300 --size 128
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_camera_rig.py [--smoke]
 """
 
 from __future__ import annotations
 
-import os
+import sys
+import time
+from pathlib import Path
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, before numpy starts its thread pool
+import numpy as np
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import time  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import Options, main_for, stats  # noqa: E402
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-
-from lapla.data.camera_rig import CameraRig, GroundMap, default_rig  # noqa: E402
+SPACING, HALF_WIDTH = 60.0, 3.5
 
 
-def town(extent: float, spacing: float, half_width: float):
+def town(extent: float, spacing: float = SPACING, half_width: float = HALF_WIDTH):
     """Road rectangles and lane lines (both edges and the centre) of a square grid of straight
     roads every ``spacing`` metres, covering [-extent, extent]^2."""
     roads, lines = [], []
@@ -39,7 +39,8 @@ def town(extent: float, spacing: float, half_width: float):
     return roads, lines
 
 
-def scatter_vehicles(rng: np.random.Generator, n: int, extent: float, spacing: float, half_width: float) -> np.ndarray:
+def scatter_vehicles(rng: np.random.Generator, n: int, extent: float, spacing: float = SPACING,
+                     half_width: float = HALF_WIDTH) -> np.ndarray:
     """``n`` boxes (x, y, heading, length, width, height) in the lanes of the road grid."""
     k = rng.choice(np.arange(-extent, extent + 1e-9, spacing), n)
     along = rng.uniform(-extent, extent, n)
@@ -52,62 +53,65 @@ def scatter_vehicles(rng: np.random.Generator, n: int, extent: float, spacing: f
     return np.column_stack([x, y, heading, size])
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--repeats", type=int, default=300, help="frames to time")
-    parser.add_argument("--size", type=int, default=128, help="image width and height in pixels")
-    parser.add_argument("--vehicles", type=int, default=400, help="vehicles in the whole town")
-    parser.add_argument("--extent", type=float, default=300.0, help="half side of the town, metres")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
-    cv2.setNumThreads(1)
+def scene(size: int, steps: int, vehicles: int = 400, extent: float = 300.0, seed: int = 0) -> dict:
+    """The town, the rig, and per step the ego pose and the boxes in view (none within 5 m)."""
+    from lapla.data.camera_rig import CameraRig, GroundMap, default_rig
 
-    spacing, half_width = 60.0, 3.5
-    rng = np.random.default_rng(args.seed)
+    rng = np.random.default_rng(seed)
     t0 = time.perf_counter()
-    roads, lines = town(args.extent, spacing, half_width)
+    roads, lines = town(extent)
     ground = GroundMap(roads, lines)
     map_s = time.perf_counter() - t0
-    rig = CameraRig(default_rig(args.size, args.size))
-    boxes = scatter_vehicles(rng, args.vehicles, args.extent, spacing, half_width)
+    rig = CameraRig(default_rig(size, size))
+    boxes = scatter_vehicles(rng, vehicles, extent)
+    xs = np.linspace(-0.5 * extent, 0.5 * extent, steps)  # the ego drives along the road y = 0
+    poses = [(x, -HALF_WIDTH / 2, rng.normal(0, 0.05)) for x in xs]
+    dist = [np.hypot(boxes[:, 0] - p[0], boxes[:, 1] - p[1]) for p in poses]
+    return {"ground": ground, "rig": rig, "poses": poses, "boxes": [boxes[d > 5.0] for d in dist],
+            "in_range": [int(np.sum((d > 5.0) & (d <= rig.max_range))) for d in dist], "map_s": map_s}
 
-    # The ego drives along the road y = 0 through the town; one pose per timed frame.
-    xs = np.linspace(-0.5 * args.extent, 0.5 * args.extent, args.repeats)
-    poses = [(x, -half_width / 2, rng.normal(0, 0.05)) for x in xs]
-    # Other vehicles never occupy the ego's own space: drop those within 5 m of it.
-    distances = [np.hypot(boxes[:, 0] - p[0], boxes[:, 1] - p[1]) for p in poses]
-    frame_boxes = [boxes[d > 5.0] for d in distances]
-    in_range = [int(np.sum((d > 5.0) & (d <= rig.max_range))) for d in distances]
-    no_boxes = [np.zeros((0, 6))] * len(poses)
 
-    def time_frames(boxes_per_frame: list[np.ndarray]) -> np.ndarray:
-        """Milliseconds per rendered frame (all views), after one warm-up frame."""
-        rig.render(ground, poses[0], boxes_per_frame[0])
-        times = []
-        for pose, frame in zip(poses, boxes_per_frame):
+def png_views(size: int, seed: int = 0) -> list[bytes]:
+    """Four rendered, colourised PNG views of one town step (the serving benchmark's images)."""
+    from lapla.data.images import encode_png
+
+    s = scene(size, 2, seed=seed)
+    labels = s["rig"].render(s["ground"], s["poses"][1], s["boxes"][1])
+    return [encode_png(rgb) for rgb in s["rig"].colorize(labels)]
+
+
+def run(opts: Options) -> dict:
+    import cv2
+
+    from lapla.config import read_params
+    from lapla.data.images import encode_png
+
+    cv2.setNumThreads(1)
+    layout = read_params(opts.params)["extract"]["layout"]
+    size = int(layout["image_width"])
+    steps = 20 if opts.smoke else 300
+    s = scene(size, steps)
+    rig, ground = s["rig"], s["ground"]
+    empty = np.zeros((0, 6))
+
+    def timed(fn) -> list[float]:
+        fn(0)  # warm-up
+        out = []
+        for i in range(steps):
             start = time.perf_counter()
-            rig.render(ground, pose, frame)
-            times.append(time.perf_counter() - start)
-        return np.array(times) * 1e3
+            fn(i)
+            out.append((time.perf_counter() - start) * 1e3)
+        return out
 
-    total = time_frames(frame_boxes)
-    ground_only = time_frames(no_boxes)
-    result = {
-        "views": len(rig.cameras),
-        "size": args.size,
-        "repeats": args.repeats,
-        "median_ms": round(float(np.median(total)), 3),
-        "p90_ms": round(float(np.percentile(total, 90)), 3),
-        "ground_only_median_ms": round(float(np.median(ground_only)), 3),
-        "vehicles_in_range_median": float(np.median(in_range)),
-        "map_raster_shape": list(ground.labels.shape),
-        "map_build_s": round(map_s, 3),
-    }
-    print(f"{len(rig.cameras)} views of {args.size}x{args.size}: median {result['median_ms']:.3f} ms/frame "
-          f"(p90 {result['p90_ms']:.3f}; ground only {result['ground_only_median_ms']:.3f}), "
-          f"median {result['vehicles_in_range_median']:.0f} vehicles within {rig.max_range:.0f} m")
-    print(json.dumps(result))
+    full = timed(lambda i: rig.render(ground, s["poses"][i], s["boxes"][i]))
+    ground_only = timed(lambda i: rig.render(ground, s["poses"][i], empty))
+    to_png = timed(lambda i: [encode_png(x) for x in rig.colorize(rig.render(ground, s["poses"][i], s["boxes"][i]))])
+    return {"benchmark": "camera_rig", "smoke": opts.smoke, "views": len(rig.cameras), "size": size, "steps": steps,
+            "ms_per_step": {"render": stats(full), "render_ground_only": stats(ground_only),
+                            "render_colorize_png": stats(to_png)},
+            "vehicles_in_range_p50": float(np.median(s["in_range"])), "map_raster_shape": list(ground.labels.shape),
+            "map_build_s": s["map_s"]}
 
 
 if __name__ == "__main__":
-    main()
+    main_for(run, __doc__)

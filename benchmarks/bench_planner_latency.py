@@ -1,32 +1,50 @@
-"""Latency of ``Planner.plan``: LaPla's one parallel pass vs the ar_tokens baseline's T-step decoding.
+"""Planner latency: LaPla's one parallel pass vs the ar_tokens baseline's T-step decoding, and the
+cost of Best-of-N (N = vla.candidates vs N = 1). Items 1 and 2 of the benchmarks.
 
-Builds the tiny default planner (the repo's params.yaml: ``vla`` on the ``extract`` layout, a
-prior of the ``prior`` section's shape) three times on the same saved tiny backbone, untrained
-(latency does not depend on the weights): LaPla M3 with N = ``vla.candidates`` (20), LaPla M3
-with N = 1 (``deterministic``), and ``ar_tokens`` (greedy, one prefill + T-1 KV-cached steps; its
-K-Disk codebook fitted on synthetic bicycle futures). Each is exported and loaded back with
-``Planner.load``, then all three plan the same observation in one process, round-robin, after a
-warm-up: the whole ``plan`` (image tokenization of the (H+1) x C views included, which is the same
-for all three) and the model's forward alone (``plan`` minus building the batch). Prints p50/p99
-per planner and one JSON line with the ratios. With 30 runs p99 is close to the slowest run.
+Three configurations, each with its own backbone shared by all planners of the configuration
+(untrained: latency does not depend on the weights):
 
-    OMP_NUM_THREADS=1 PYTHONPATH=src python benchmarks/bench_planner_latency.py --runs 30
+* ``tiny``: the repo's default (params.yaml: ``vla`` on the ``extract`` layout, a prior of the
+  ``prior`` section's shape), exported and loaded back with ``Planner.load`` exactly as the
+  pipeline's artifact is;
+* ``mid_short`` / ``mid_long``: a randomly initialised Emu3 text model of ~115M parameters
+  (:data:`MID`), built from config in code, on the tiny default's visual context (336 visual
+  tokens) and on a 2.6x longer one (80 px views: 880 visual tokens); in-memory planners, 4 and 3
+  timed runs after one warm-up (a forward takes seconds on one core).
+
+Per configuration: LaPla M3 with N = ``vla.candidates`` (20), LaPla M3 with N = 1
+(``deterministic``) and ``ar_tokens`` (greedy, one prefill + T-1 KV-cached steps; K-Disk
+codebook on synthetic futures) plan the same observation (8 random 128 x 128 views, the same
+context for all three), round-robin after a warm-up. Timed: ``model`` (the forward on a prepared
+batch: what differs between the planners), ``plan`` (tiny only: the whole ``Planner.plan``,
+image tokenization included) and ``batch`` (image tokenization + history, shared), and
+``ar_prefill`` (ar_tokens' context pass alone), which splits the AR time into the prefill and the
+T-1 decoding steps; the tiny configuration also times ar_tokens without the KV cache (T full
+passes: the ceiling of the ratio).
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_planner_latency.py [--smoke]
 """
 
 from __future__ import annotations
 
-import os
+import copy
+import functools
+import sys
+import tempfile
+from pathlib import Path
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, before torch starts its thread pool
+import numpy as np
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import Options, log, main_for, ratio, round_robin, stats  # noqa: E402
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+# The mid-size Emu3 text model: 16 layers of width 768 (~115M parameters in the text model), and
+# the longer visual context: 80 px views, 10 x 11 tokens each (880 visual tokens, 2.6x the default).
+MID = {"hidden_size": 768, "intermediate_size": 2048, "num_layers": 16, "num_heads": 12}
+MID_LONG_IMAGE = 80
+# The smoke run's backbone (the tests' tiny one).
+SMOKE = {"hidden_size": 32, "intermediate_size": 64, "num_layers": 2, "num_heads": 2, "text_vocab_size": 300,
+         "image_size": 16, "vq_codebook_size": 32, "vq_levels": 3}
 
 
 def synthetic_futures(n: int, f: int, dt: float, seed: int = 0) -> np.ndarray:
@@ -41,134 +59,220 @@ def synthetic_futures(n: int, f: int, dt: float, seed: int = 0) -> np.ndarray:
     return poses
 
 
-def build_planners(tmp: Path, params_file: str, log=print) -> dict:
+def settings(params_file: str, backbone: dict | None = None, smoke: bool = False):
+    """(layout, prior params, vla params) of the params file; ``backbone`` overrides
+    ``vla.backbone``; the image tokenizer is never pretrained here (latency only)."""
     from lapla.config import read_params, validate_section
     from lapla.data.extract import make_layout
-    from lapla.prior.frozen import export_frozen, load_frozen, save_prior
-    from lapla.prior.rvq_vae import PriorConfig, ResidualVQVAE
-    from lapla.vla.ar_tokens import fit_codebook, set_codebook
-    from lapla.vla.backbone import build_tiny, load_backbone, save_backbone
-    from lapla.vla.module import build_module
-    from lapla.vla.planner import Planner, export_planner
-    from lapla.vla.sequence import COMMAND_TEXT, instruction_text
 
     raw = read_params(params_file)
     layout = make_layout(validate_section("extract", raw["extract"]))
-    pr = validate_section("prior", raw["prior"])
-    vla = dict(raw["vla"])
-    vla["backbone"] = {**vla.get("backbone", {}), "vq_pretrain_steps": 0}  # latency only: no pretraining
-    base = validate_section("vla", vla)
+    prior = validate_section("prior", raw["prior"])
+    vla = copy.deepcopy(raw["vla"])
+    vla["backbone"] = {**vla.get("backbone", {}), **(SMOKE if smoke else {}), **(backbone or {}),
+                       "vq_pretrain_steps": 0}
+    if smoke:
+        vla["candidates"] = 4
+    return layout, prior, validate_section("vla", vla)
+
+
+def build_prior(tmp: Path, layout, pr) -> str:
+    """An untrained frozen prior of the ``prior`` section's shape; returns its directory."""
+    import torch
+
+    from lapla.prior.frozen import export_frozen, save_prior
+    from lapla.prior.rvq_vae import PriorConfig, ResidualVQVAE
 
     torch.manual_seed(0)
-    prior_cfg = PriorConfig(codebook_sizes=tuple(pr.codebook_sizes), history_window=pr.history_window,
-                            hidden_dim=pr.hidden_dim, latent_dim=pr.latent_dim, kmeans_init=False,
-                            history_steps=layout.history_steps, future_steps=layout.future_steps, dt=layout.dt)
-    save_prior(ResidualVQVAE(prior_cfg), tmp / "prior")
+    cfg = PriorConfig(codebook_sizes=tuple(pr.codebook_sizes), history_window=pr.history_window,
+                      hidden_dim=pr.hidden_dim, latent_dim=pr.latent_dim, kmeans_init=False,
+                      history_steps=layout.history_steps, future_steps=layout.future_steps, dt=layout.dt)
+    save_prior(ResidualVQVAE(cfg), tmp / "prior")
     export_frozen(tmp / "prior", tmp / "prior_frozen")
-    prior_path = str(tmp / "prior_frozen")
+    return str(tmp / "prior_frozen")
 
-    texts = [instruction_text(base.instruction, c, layout.future_steps * layout.dt) for c in range(len(COMMAND_TEXT))]
-    backbone, tok = build_tiny(base.backbone, texts, None, log=log)
+
+def build_backbone(params, layout, extra_texts=()):
+    """(backbone, tokenizer) of ``vla.backbone`` (random init from its seed), frozen, eval mode;
+    the tokenizer is trained on the instructions and ``extra_texts``."""
+    from lapla.vla.backbone import build_tiny
+    from lapla.vla.sequence import COMMAND_TEXT, instruction_text
+
+    texts = [instruction_text(params.instruction, c, layout.future_steps * layout.dt) for c in range(len(COMMAND_TEXT))]
+    texts += list(extra_texts)
+    model, tok = build_tiny(params.backbone, texts, None, log=lambda *a: None)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model.eval(), tok
+
+
+def n_visual(params, layout) -> int:
+    side = params.backbone.image_size // 2 ** (params.backbone.vq_levels - 1)
+    return (layout.history_frames + 1) * len(layout.cameras) * side * (side + 1)
+
+
+def variants(base) -> dict:
+    """The compared planners' params: LaPla N = candidates, LaPla N = 1, ar_tokens."""
+    return {f"lapla_n{base.candidates}": base.model_copy(update={"variant": "M3"}),
+            "lapla_n1": base.model_copy(update={"variant": "M3", "deterministic": True}),
+            "ar_tokens": base.model_copy(update={"variant": "ar_tokens"})}
+
+
+@functools.lru_cache(maxsize=4)
+def action_codebook(size: int, future_steps: int, dt: float) -> np.ndarray:
+    """ar_tokens' K-Disk codebook on 1000 synthetic futures (fitted once per process)."""
+    from lapla.vla.ar_tokens import fit_codebook
+
+    return fit_codebook(synthetic_futures(1000, future_steps, dt), size)
+
+
+def make_model(params, layout, backbone, tok, prior_path: str):
+    """The planner's model on a private copy of ``backbone`` (LoRA and action rows are injected in
+    place), in eval mode."""
+    from lapla.prior.frozen import load_frozen
+    from lapla.vla.ar_tokens import set_codebook
+    from lapla.vla.module import build_module
+
+    if params.variant == "ar_tokens":
+        set_codebook(action_codebook(params.kdisk_size, layout.future_steps, layout.dt))
+    bb, tk = copy.deepcopy(backbone), copy.deepcopy(tok)
+    model, _ = build_module(params, layout, bb, tk, load_frozen(prior_path), n_visual(params, layout), 0)
+    return model.eval()
+
+
+def export_planners(tmp: Path, params_file: str, smoke: bool = False, names=None) -> dict:
+    """The tiny default's planners, exported as artifacts and loaded back with ``Planner.load``:
+    {"dirs": {name: dir}, "planners": {name: Planner}, "layout", "params"}. Also used by the
+    serving benchmark."""
+    from lapla.prior.frozen import load_frozen
+    from lapla.vla.backbone import save_backbone
+    from lapla.vla.planner import Planner, export_planner
+
+    layout, pr, base = settings(params_file, smoke=smoke)
+    prior_path = build_prior(tmp, layout, pr)
+    backbone, tok = build_backbone(base, layout)
     spec = {"kind": "tiny", "params": base.backbone.model_dump()}
     save_backbone(backbone, tok, tmp / "backbone", spec)
-    side = base.backbone.image_size // 2 ** (base.backbone.vq_levels - 1)
-    n_visual = (layout.history_frames + 1) * len(layout.cameras) * side * (side + 1)
-
-    variants = {"lapla_n%d" % base.candidates: base.model_copy(update={"variant": "M3"}),
-                "lapla_n1": base.model_copy(update={"variant": "M3", "deterministic": True}),
-                "ar_tokens": base.model_copy(update={"variant": "ar_tokens"})}
-    planners = {}
-    for name, params in variants.items():
-        bb, tk = load_backbone(tmp / "backbone")
-        prior = load_frozen(prior_path)
-        if params.variant == "ar_tokens":
-            set_codebook(fit_codebook(synthetic_futures(4000, layout.future_steps, layout.dt), params.kdisk_size))
-        model, _ = build_module(params, layout, bb, tk, prior, n_visual, 0)
+    dirs, planners = {}, {}
+    for name, params in variants(base).items():
+        if names is not None and name not in names:
+            continue
+        model = make_model(params, layout, backbone, tok, prior_path)
         result = {"model": model, "backbone_spec": spec, "backbone_dir": tmp / "backbone", "prior_path": prior_path,
-                  "prior": prior, "config_hash": name, "counts": model.parameter_counts()}
+                  "prior": load_frozen(prior_path), "config_hash": name, "counts": model.parameter_counts()}
         export_planner(result, params, layout, tmp / name)
+        dirs[name] = tmp / name
         planners[name] = Planner.load(tmp / name)
-    return {"planners": planners, "layout": layout, "n_visual": n_visual, "params": base}
+    return {"dirs": dirs, "planners": planners, "layout": layout, "params": base}
 
 
-def observation(layout, seed: int = 0) -> dict:
+def memory_planners(tmp: Path, params_file: str, backbone: dict, smoke: bool = False) -> dict:
+    """Planners on a backbone built from config in code, in memory (no artifact)."""
+    from lapla.vla.planner import Planner
+
+    layout, pr, base = settings(params_file, backbone, smoke=smoke)
+    prior_path = build_prior(tmp, layout, pr)
+    bb, tok = build_backbone(base, layout)
+    planners = {}
+    for name, params in variants(base).items():
+        model = make_model(params, layout, bb, tok, prior_path)
+        planners[name] = Planner(model, params, layout, model.emu, {})
+    return {"planners": planners, "layout": layout, "params": base}
+
+
+def observation(layout, seed: int = 0, encoded: bool = False) -> dict:
+    """(H+1) x C random views of the layout's size (uint8 arrays, or PNG bytes), a 5 m/s straight
+    history, command straight."""
+    from lapla.data.images import encode_png
+
     g = np.random.default_rng(seed)
     n = (layout.history_frames + 1) * len(layout.cameras)
     images = [g.integers(0, 256, (layout.image_height, layout.image_width, 3), dtype=np.uint8) for _ in range(n)]
+    if encoded:
+        images = [encode_png(im) for im in images]
     p = layout.history_steps + 1
     hist = np.zeros((p, 3), np.float32)
     hist[:, 0] = np.arange(-(p - 1), 1) * 5.0 * layout.dt  # 5 m/s straight, current pose at the origin
     return {"images": images, "ego_history": hist, "command": "straight", "speed": 5.0}
 
 
-def stats(ms: list[float]) -> dict:
-    a = np.asarray(ms)
-    return {"p50": float(np.median(a)), "p99": float(np.percentile(a, 99)), "mean": float(a.mean())}
+def time_config(built: dict, runs: int, warmup: int, with_plan: bool, no_cache: bool) -> dict:
+    """Round-robin timings of one configuration's planners (see the module docstring)."""
+    import torch
 
-
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--runs", type=int, default=30, help="timed plans per planner")
-    parser.add_argument("--warmup", type=int, default=5, help="untimed plans per planner first")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
-    parser.add_argument("--params", default="params.yaml", help="the params file (read only)")
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-
-    with tempfile.TemporaryDirectory(prefix="bench_planner_") as d:
-        run(build_planners(Path(d), args.params, log=lambda *a: None), args)
-
-
-def run(built: dict, args) -> None:
     planners, layout = built["planners"], built["layout"]
     obs = observation(layout)
     batches = {k: p.batch(obs) for k, p in planners.items()}
-    for k in planners:  # the same context for all three
-        assert all(torch.equal(batches[k][f], batches["ar_tokens"][f]) for f in batches[k])
-
-    plan_ms = {k: [] for k in planners}
-    model_ms = {k: [] for k in planners}
-    batch_ms = []
+    ref = batches["ar_tokens"]
+    for k, b in batches.items():  # the same context for every planner
+        assert all(torch.equal(b[f], ref[f]) for f in b), k
+    ar = planners["ar_tokens"].model
+    emb, mask, _ = ar.context(ref)
+    fns = {"batch": lambda: planners["ar_tokens"].batch(obs)}
+    for k, p in planners.items():
+        fns[f"{k}/model"] = (lambda p=p, b=batches[k]: p.model(b))
+        if with_plan:
+            fns[f"{k}/plan"] = (lambda p=p: p.plan(obs))
+    fns["ar_tokens/prefill"] = lambda: ar.text_model(inputs_embeds=emb, attention_mask=mask, use_cache=True)
+    if no_cache:
+        fns["ar_tokens_no_cache/model"] = lambda: ar.generate(ref, use_cache=False)
     with torch.no_grad():
-        for i in range(args.warmup + args.runs):
-            for k, p in planners.items():  # round-robin: drift hits all planners alike
-                t0 = time.perf_counter()
-                out = p.plan(obs)
-                t1 = time.perf_counter()
-                p.model(batches[k])
-                t2 = time.perf_counter()
-                if i >= args.warmup:
-                    plan_ms[k].append((t1 - t0) * 1e3)
-                    model_ms[k].append((t2 - t1) * 1e3)
-                assert out["plan"].shape == (layout.future_steps, 3)
-            t0 = time.perf_counter()
-            planners["ar_tokens"].batch(obs)
-            if i >= args.warmup:
-                batch_ms.append((time.perf_counter() - t0) * 1e3)
-
+        for k, p in planners.items():  # every planner answers in the right shape
+            out = p.plan(obs)
+            assert out["plan"].shape == (layout.future_steps, 3), k
+        times = round_robin(fns, runs, warmup)
+    timed = {k: stats(v) for k, v in times.items()}
+    seq = planners["ar_tokens"].model.seq
+    text = ar.text_model
+    counts = {"text_model": sum(p.numel() for n, p in text.named_parameters() if "lora_" not in n and "new_rows" not in n),
+              "backbone": planners["lapla_n1"].model.parameter_counts()["backbone"]}
     n = built["params"].candidates
-    lap, one, ar = f"lapla_n{n}", "lapla_n1", "ar_tokens"
-    plan = {k: stats(v) for k, v in plan_ms.items()}
-    model = {k: stats(v) for k, v in model_ms.items()}
-    seq = planners[lap].model.seq
-    print(f"planner latency, {args.runs} runs after {args.warmup} warm-up, {args.threads} thread(s); sequence "
-          f"{seq.prefix_length} tokens ({seq.n_visual} visual), T = {layout.future_steps}")
-    print(f"{'planner':<12} {'plan p50':>9} {'plan p99':>9} {'model p50':>10} {'model p99':>10}  (ms)")
-    for k in planners:
-        print(f"{k:<12} {plan[k]['p50']:9.2f} {plan[k]['p99']:9.2f} {model[k]['p50']:10.2f} {model[k]['p99']:10.2f}")
-    print(f"batch (image tokenization + history, shared): p50 {stats(batch_ms)['p50']:.2f} ms")
-    ratios = {}
-    for what, d in (("plan", plan), ("model", model)):
-        for q in ("p50", "p99"):
-            ratios[f"ar_over_lapla_n{n}_{what}_{q}"] = d[ar][q] / d[lap][q]
-            ratios[f"ar_over_lapla_n1_{what}_{q}"] = d[ar][q] / d[one][q]
-            ratios[f"n{n}_over_n1_{what}_{q}"] = d[lap][q] / d[one][q]
-    print(json.dumps({"benchmark": "planner_latency", "runs": args.runs, "warmup": args.warmup,
-                      "threads": args.threads, "future_steps": layout.future_steps, "candidates": n,
-                      "sequence_tokens": seq.prefix_length, "plan_ms": plan, "model_ms": model,
-                      "batch_ms": stats(batch_ms), "ratios": {k: round(v, 3) for k, v in ratios.items()}},
-                     sort_keys=True))
+    lap, one = f"lapla_n{n}", "lapla_n1"
+    out = {"runs": runs, "warmup": warmup, "candidates": n, "future_steps": layout.future_steps,
+           "sequence_tokens": seq.prefix_length, "visual_tokens": seq.n_visual, "context_tokens": seq.query_start,
+           "parameters": counts, "backbone": built["params"].backbone.model_dump(include={
+               "hidden_size", "intermediate_size", "num_layers", "num_heads", "image_size", "vq_levels"}),
+           "ms": timed, "ratios": {}}
+    r = out["ratios"]
+    for q in ("p50", "p99"):
+        r[f"ar_over_lapla_n{n}_model_{q}"] = ratio(timed["ar_tokens/model"], timed[f"{lap}/model"], q)
+        r[f"ar_over_lapla_n1_model_{q}"] = ratio(timed["ar_tokens/model"], timed[f"{one}/model"], q)
+        r[f"n{n}_over_n1_model_{q}"] = ratio(timed[f"{lap}/model"], timed[f"{one}/model"], q)
+        if with_plan:
+            r[f"ar_over_lapla_n{n}_plan_{q}"] = ratio(timed["ar_tokens/plan"], timed[f"{lap}/plan"], q)
+            r[f"n{n}_over_n1_plan_{q}"] = ratio(timed[f"{lap}/plan"], timed[f"{one}/plan"], q)
+        if no_cache:
+            r[f"ar_no_cache_over_lapla_n{n}_model_{q}"] = ratio(timed["ar_tokens_no_cache/model"],
+                                                                timed[f"{lap}/model"], q)
+    pre, arm = timed["ar_tokens/prefill"]["p50"], timed["ar_tokens/model"]["p50"]
+    out["ar_split_ms"] = {"prefill_p50": pre, "per_decoding_step_p50": (arm - pre) / max(1, layout.future_steps - 1)}
+    return out
+
+
+def run(opts: Options) -> dict:
+    import torch
+
+    runs, warmup = (3, 1) if opts.smoke else (30, 5)
+    mid_runs = {"mid_short": 2, "mid_long": 2} if opts.smoke else {"mid_short": 4, "mid_long": 3}
+    configs = {}
+    with tempfile.TemporaryDirectory(prefix="bench_planner_", dir=opts.workdir) as d:
+        tmp = Path(d)
+        log("planner latency: tiny default")
+        with torch.no_grad():
+            configs["tiny"] = time_config(export_planners(tmp / "tiny", opts.params, opts.smoke), runs, warmup,
+                                          with_plan=True, no_cache=True)
+        mid = {} if opts.smoke else MID
+        for name, extra in (("mid_short", {}), ("mid_long", {"image_size": MID_LONG_IMAGE})):
+            if opts.smoke and name == "mid_long":
+                extra = {"image_size": 32}
+            log(f"planner latency: {name}")
+            built = memory_planners(tmp / name, opts.params, {**mid, **extra}, opts.smoke)
+            with torch.no_grad():
+                configs[name] = time_config(built, mid_runs[name], 1, with_plan=False, no_cache=False)
+            del built
+    return {"benchmark": "planner_latency", "smoke": opts.smoke, "threads": torch.get_num_threads(),
+            "configs": configs}
 
 
 if __name__ == "__main__":
-    main()
+    main_for(run, __doc__)

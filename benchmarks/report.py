@@ -1,0 +1,243 @@
+"""The benchmark results -> the goals rows and the Markdown table (reports/bench/table.md, and the
+block of the README between the ``bench:begin`` / ``bench:end`` markers)."""
+
+from __future__ import annotations
+
+import re
+
+BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
+
+
+def _get(d, *path):
+    for k in path:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+def _x(v) -> str:
+    return "–" if v is None else f"{v:.2f}×"
+
+
+def _ms(v) -> str:
+    return "–" if v is None else (f"{v:.0f} ms" if v >= 100 else f"{v:.2f} ms")
+
+
+def _s(v) -> str:
+    if v is None:
+        return "–"
+    return f"{v / 60:.1f} min" if v >= 120 else f"{v:.1f} s"
+
+
+def _met(ok) -> str:
+    return "–" if ok is None else ("yes" if ok else "**no**")
+
+
+def goals(results: dict) -> list[dict]:
+    """One row per goal of the issue: what was measured, the goal, met or not, live or recorded."""
+    rows = []
+    lat = _get(results, "planner_latency", "configs") or {}
+    for name in ("tiny", "mid_short", "mid_long"):
+        c = lat.get(name)
+        if not c:
+            continue
+        n = c["candidates"]
+        r = c["ratios"].get(f"ar_over_lapla_n{n}_model_p50")
+        label = {"tiny": "tiny default", "mid_short": "mid-size", "mid_long": "mid-size, long context"}[name]
+        rows.append({"key": f"latency_{name}", "item": 1, "what": f"AR ÷ LaPla latency, {label} ({c['parameters']['text_model'] / 1e6:.2f}M, "
+                                        f"{c['context_tokens']} ctx tokens), model p50",
+                     "value": _x(r), "goal": "≥ 3×", "met": None if r is None else r >= 3.0, "source": "live"})
+        if name == "tiny" and c["ratios"].get(f"ar_over_lapla_n{n}_plan_p50") is not None:
+            r = c["ratios"][f"ar_over_lapla_n{n}_plan_p50"]
+            rows.append({"key": "latency_tiny_plan", "item": 1, "what": "AR ÷ LaPla latency, tiny default, whole `plan` p50 (image tokenizer incl.)",
+                         "value": _x(r), "goal": "≥ 3×", "met": r >= 3.0, "source": "live"})
+    for name in ("tiny", "mid_short"):
+        c = lat.get(name)
+        if not c:
+            continue
+        n = c["candidates"]
+        r = c["ratios"].get(f"n{n}_over_n1_model_p50")
+        rows.append({"key": f"bon_{name}", "item": 2, "what": f"Best-of-N: N = {n} ÷ N = 1, {'tiny default' if name == 'tiny' else 'mid-size'}, "
+                                        f"model p50", "value": _x(r), "goal": "≤ 1.05×",
+                     "met": None if r is None else r <= 1.05, "source": "live"})
+    srv = results.get("serving")
+    if srv and "overhead_ms" in srv:
+        v = srv["overhead_ms"]["grpc_step_minus_plan_p50"]
+        rows.append({"key": "serving", "item": 3, "what": f"gRPC step ({srv['images_per_step']} images + egomotion + route + drive) "
+                                        "− in-process `plan`, p50", "value": _ms(v), "goal": "≤ 2 ms",
+                     "met": v <= 2.0, "source": "live"})
+    tr = results.get("training")
+    if tr and "samples_per_s" in tr:
+        v = tr["loader_over_step"]
+        rows.append({"key": "loader", "item": 4, "what": f"loader ÷ fine-tune step, samples/s ({tr['samples_per_s']['loader']:.0f} vs "
+                                        f"{tr['samples_per_s']['step']:.1f})", "value": _x(v), "goal": "≥ 5×",
+                     "met": v >= 5.0, "source": "live"})
+    pipe = results.get("pipeline")
+    if pipe:
+        cold = pipe.get("cold")
+        if cold:
+            total = cold.get("total_with_install_s", cold.get("repro_s"))
+            what = "cold `make install` + `dvc repro`" if cold.get("install") else "cold `dvc repro` (install not timed)"
+            rows.append({"key": "cold", "item": 5, "what": what, "value": _s(total), "goal": "≤ 15 min",
+                         "met": total <= 900, "source": f"recorded {cold['date'][:10]} (`--cold`)"})
+        rec = _get(pipe, "recorded", "summary") or {}
+        if rec.get("recorded"):
+            rows.append({"key": "recorded_sum", "item": 5, "what": f"sum of the stages' recorded run times ({rec['recorded']}/{rec['stages']} "
+                                            "stages; start-up excluded)", "value": _s(rec["sum_s"]), "goal": "≤ 15 min",
+                         "met": None if cold else rec["sum_s"] <= 900,
+                         "source": f"recorded {rec['last_end'][:10]} (MLflow)"})
+        noop = pipe.get("noop") or {}
+        rows.append({"key": "noop", "item": 5, "what": "no-op `dvc repro`" + (" (smoke project)" if pipe.get("smoke") else ""),
+                     "value": _s(_get(noop, "s", "p50")) if noop.get("measured") else f"not measured: {noop.get('reason')}",
+                     "goal": "≤ 10 s", "met": (_get(noop, "s", "p50") <= 10.0) if noop.get("measured") else None,
+                     "source": "live"})
+    sim = results.get("simulator")
+    rig = results.get("camera_rig")
+    if rig and "ms_per_step" in rig:
+        rows.append({"key": "rig", "item": 6, "what": f"camera rig, {rig['views']} views {rig['size']}², render per step p50",
+                     "value": _ms(rig["ms_per_step"]["render"]["p50"]), "goal": "–", "met": None, "source": "live"})
+    if sim and "metadrive" in sim:
+        rows.append({"key": "metadrive", "item": 6, "what": "MetaDrive steps/s (0.1 s steps), p50",
+                     "value": f"{sim['metadrive']['steps_per_s']['p50']:.0f}", "goal": "–", "met": None,
+                     "source": "live"})
+        cl = sim.get("closed_loop") or {}
+        for name, row in (cl.get("stages") or {}).items():
+            if row.get("recorded"):
+                n = row.get("scenarios")
+                rows.append({"key": f"closed_loop_{name}", "item": 6, "what": f"closed loop `{name}` wall time ({n if n is not None else '?'} scenarios)",
+                             "value": _s(row["seconds"]), "goal": "≤ 10 min (60)",
+                             "met": row["seconds"] <= 600 if n in (None, 60) else None,
+                             "source": f"recorded {row['end'][:10]} (MLflow)"})
+        if not cl.get("recorded"):
+            rows.append({"key": "closed_loop", "item": 6, "what": "closed loop, 60 scenarios", "value": f"not recorded: {cl.get('reason', '')}",
+                         "goal": "≤ 10 min", "met": None, "source": "–"})
+    for name, res in results.items():
+        if "error" in res:
+            rows.append({"key": f"error_{name}", "item": "!", "what": f"{name} failed", "value": res["error"][:120], "goal": "–", "met": None,
+                         "source": "live"})
+    return rows
+
+
+def header(summary: dict) -> str:
+    m = summary["machine"]
+    load = m.get("load_average") or []
+    smoke = " **smoke settings: timings mean nothing**" if summary.get("smoke") else ""
+    return (f"Run {summary['date']} on {m['cpu']}, {m['usable_cores']} usable cores ({m['logical_cores']} logical), "
+            f"torch {m['torch']} with {m['torch_threads']} thread(s), Python {m['python']}; load average "
+            f"{' / '.join(f'{x:.1f}' for x in load[:3]) or '?'} at the start (other processes share the cores: "
+            f"absolute times are noisy, the ratios are measured side by side). `make bench` took "
+            f"{_s(summary['seconds'])}.{smoke}")
+
+
+def goals_table(rows: list[dict]) -> str:
+    out = ["| # | figure | measured | goal | met | source |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['item']} | {r['what']} | {r['value']} | {r['goal']} | {_met(r['met'])} | {r['source']} |")
+    return "\n".join(out)
+
+
+def details(results: dict) -> str:
+    parts = []
+    lat = _get(results, "planner_latency", "configs")
+    if lat:
+        parts += ["### 1–2. Planner latency (ms, p50 / p99; model forward on a prepared batch)", "",
+                  "| config | text params | ctx tokens | runs | LaPla N | LaPla N = 1 | ar_tokens | AR ÷ LaPla | "
+                  "N ÷ 1 | AR prefill | AR per step |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for name, c in lat.items():
+            n, ms = c["candidates"], c["ms"]
+
+            def pp(k):
+                return f"{ms[k]['p50']:.1f} / {ms[k]['p99']:.1f}" if k in ms else "–"
+
+            parts.append(f"| {name} | {c['parameters']['text_model'] / 1e6:.2f}M | {c['context_tokens']} | {c['runs']} | "
+                         f"{pp(f'lapla_n{n}/model')} | {pp('lapla_n1/model')} | {pp('ar_tokens/model')} | "
+                         f"{_x(c['ratios'].get(f'ar_over_lapla_n{n}_model_p50'))} | "
+                         f"{_x(c['ratios'].get(f'n{n}_over_n1_model_p50'))} | {c['ar_split_ms']['prefill_p50']:.1f} | "
+                         f"{c['ar_split_ms']['per_decoding_step_p50']:.1f} |")
+        tiny = lat.get("tiny")
+        if tiny and "ar_tokens_no_cache/model" in tiny["ms"]:
+            n = tiny["candidates"]
+            parts += ["", f"Tiny default, whole `plan` (image tokenization of the 8 views included; shared `batch` "
+                          f"p50 {tiny['ms']['batch']['p50']:.1f} ms): LaPla {tiny['ms'][f'lapla_n{n}/plan']['p50']:.1f}, "
+                          f"ar_tokens {tiny['ms']['ar_tokens/plan']['p50']:.1f} ms "
+                          f"({_x(tiny['ratios'].get(f'ar_over_lapla_n{n}_plan_p50'))}); ar_tokens without the KV cache "
+                          f"(T full passes) {tiny['ms']['ar_tokens_no_cache/model']['p50']:.1f} ms "
+                          f"({_x(tiny['ratios'].get(f'ar_no_cache_over_lapla_n{n}_model_p50'))} LaPla)."]
+        parts.append("")
+    srv = results.get("serving")
+    if srv and "ms" in srv:
+        ms, pc = srv["ms"], srv["per_call_ms"]
+        parts += [f"### 3. Serving ({srv['planner']}, {srv['server']}, {srv['runs']} steps, ms p50 / p99)", "",
+                  "| in-process `plan` | `DriveSession` step | gRPC step | drive RPC | server planner | drive RPC − server planner |",
+                  "|---|---|---|---|---|---|",
+                  f"| {ms['plan']['p50']:.1f} / {ms['plan']['p99']:.1f} | {ms['session_step']['p50']:.1f} / "
+                  f"{ms['session_step']['p99']:.1f} | {ms['grpc_step']['p50']:.1f} / {ms['grpc_step']['p99']:.1f} | "
+                  f"{pc['drive_rpc']['p50']:.1f} | {pc['server_plan']['p50']:.1f} | "
+                  f"{pc['drive_rpc_minus_server_plan']['p50']:.2f} |", ""]
+    tr = results.get("training")
+    if tr and "samples_per_s" in tr:
+        r = tr["samples_per_s"]
+        parts += [f"### 4. Training ({tr['variant']}, N = {tr['candidates']}, batch {tr['batch_size']}, "
+                  f"{tr['num_workers']} loader workers, {tr['data']})", "",
+                  "| loader | step (fwd + bwd + AdamW) | Lightning fit | image tokenization |", "|---|---|---|---|",
+                  f"| {r['loader']:.0f} samples/s | {r['step']:.1f} samples/s | {r['fit']:.1f} samples/s | "
+                  f"{r['encode_frames']:.1f} frames/s |", ""]
+    pipe = results.get("pipeline")
+    if pipe:
+        rec = pipe["recorded"]
+        parts += ["### 5. Pipeline (recorded stage run times, MLflow)", "", "| stage | seconds | ended (UTC) |",
+                  "|---|---|---|"]
+        for name, row in rec["stages"].items():
+            parts.append(f"| {name} | {row['seconds']:.1f} | {row['end']} |" if row.get("recorded")
+                         else f"| {name} | – | {row.get('reason')} |")
+        s = rec["summary"]
+        if s.get("recorded"):
+            parts += ["", f"Sum {_s(s['sum_s'])}; first start to last end {_s(s['span_s'])} "
+                          f"({s['first_start']} → {s['last_end']}); slowest {s['slowest']['stage']} "
+                          f"({_s(s['slowest']['seconds'])})."]
+        cold = pipe.get("cold")
+        if cold:
+            stages = ", ".join(f"{k} {v:.0f} s" for k, v in cold["stages_s"].items())
+            parts += ["", f"Cold run ({cold['date']}, commit {cold['commit'][:10]}): "
+                          + (f"install {_s(cold['install_s'])}, " if cold.get("install") else "")
+                          + f"`dvc repro` {_s(cold['repro_s'])} ({stages}); no-op afterwards {_s(cold['noop_after_s'])}."]
+        noop = pipe["noop"]
+        parts += ["", f"No-op `dvc repro` ({noop.get('project')}): "
+                      + (f"{_s(noop['s']['p50'])} p50 of {noop['runs']}" if noop.get("measured") else
+                         f"not measured ({noop.get('reason')})") + f"; `dvc status` {_s(noop.get('status_s'))}.", ""]
+    rig, sim = results.get("camera_rig"), results.get("simulator")
+    if (rig and "ms_per_step" in rig) or (sim and "metadrive" in sim):
+        parts += ["### 6. Simulator", ""]
+        if rig and "ms_per_step" in rig:
+            m = rig["ms_per_step"]
+            parts.append(f"- Camera rig, synthetic town ({rig['views']} views, {rig['size']}², median "
+                         f"{rig['vehicles_in_range_p50']:.0f} vehicles in range, {rig['steps']} steps): render "
+                         f"{m['render']['p50']:.2f} ms p50 ({m['render']['p99']:.2f} p99), ground only "
+                         f"{m['render_ground_only']['p50']:.2f}, with colorize + PNG {m['render_colorize_png']['p50']:.2f} ms.")
+        if sim and "metadrive" in sim:
+            md = sim["metadrive"]
+            parts.append(f"- MetaDrive ({md['map_blocks']} blocks, density {md['traffic_density']}): "
+                         f"{md['steps_per_s']['p50']:.0f} steps/s p50 ({md['sim_seconds_per_wall_second']:.1f}× real "
+                         f"time), reset {md['reset_s']:.2f} s; rig on its map {md['rig_on_map_ms']['render']['p50']:.2f} ms "
+                         f"render, {md['rig_on_map_ms']['render_colorize_png']['p50']:.2f} ms with colorize + PNG "
+                         f"({md['vehicles_in_range_p50']:.0f} vehicles in range).")
+        parts.append("")
+    return "\n".join(parts)
+
+
+def table(summary: dict) -> str:
+    rows = goals(summary["results"])
+    return "\n".join(["## Benchmarks", "", header(summary), "", goals_table(rows), "", details(summary["results"])])
+
+
+def readme_block(summary: dict) -> str:
+    return "\n".join([BEGIN, header(summary), "", goals_table(goals(summary["results"])), END])
+
+
+def update_readme(text: str, summary: dict) -> str:
+    """``text`` with its bench block replaced; ValueError when the markers are missing."""
+    pattern = re.compile(re.escape(BEGIN) + r".*?" + re.escape(END), re.S)
+    if not pattern.search(text):
+        raise ValueError(f"the README has no {BEGIN} ... {END} block")
+    return pattern.sub(lambda _: readme_block(summary), text, count=1)
