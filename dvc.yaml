@@ -206,6 +206,52 @@ stages:
       - reports/eval_open/bev:
           cache: false
 
+  eval_closed:                     # closed loop: one shard of one row (a planner through `lapla serve`, or the IDM expert)
+    matrix:
+      planner: [lapla, ar_tokens, expert]   # the keys of eval_closed.planners, then expert
+      shard: [0, 1, 2, 3]                   # 0 .. eval_closed.shards - 1 (the merge checks every one)
+    cmd: python pipeline/eval_closed.py ${item.planner} ${item.shard}
+    deps:
+      - pipeline/eval_closed.py
+      - src/lapla/closed_loop
+      - src/lapla/serve
+      - src/lapla/vla
+      - src/lapla/data/camera_rig.py
+      - src/lapla/data/sources/metadrive.py
+      - src/lapla/config/__init__.py
+      - src/lapla/config/eval_closed.py
+      - ${eval_closed.scenarios}
+      - ${eval_closed.planners.lapla}
+      - ${eval_closed.planners.ar_tokens}
+    params:
+      - eval_closed
+    outs:
+      - reports/eval_closed/shards/${item.planner}-${item.shard}:
+          cache: false
+
+  eval_closed_report:              # merge the shards; fails naming any missing shard or scenario
+    cmd: python pipeline/eval_closed_report.py
+    deps:
+      - pipeline/eval_closed_report.py
+      - src/lapla/closed_loop
+      - src/lapla/config/__init__.py
+      - src/lapla/config/eval_closed.py
+      - ${eval_closed.scenarios}
+      - ${eval_closed.planners.lapla}
+      - reports/eval_closed/shards
+    params:
+      - eval_closed
+    metrics:
+      - reports/eval_closed/metrics.json:
+          cache: false
+      - reports/eval_closed/mlflow_run.json:
+          cache: false
+    outs:
+      - reports/eval_closed/table.md:
+          cache: false
+      - reports/eval_closed/scenarios.csv:
+          cache: false
+
   register:                        # lapla-planner version @candidate, after both evaluations
     cmd: python pipeline/register.py
     deps:

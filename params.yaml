@@ -119,6 +119,30 @@ eval_open:                         # open-loop L2 / collision, ST-P3 and UniAD c
   plot_frames: 6
   output: reports/eval_open
 
+eval_closed:                       # closed loop: MetaDrive + rig, the planner through `lapla serve` (see README)
+  scenarios: configs/scenarios/closed_loop_v1.yaml  # the 60 versioned scenarios
+  planners:                        # row name -> planner (path or models:/ URI); the IDM expert row is added
+    lapla: models/planner
+    ar_tokens: models/planner_ar_tokens
+  default: lapla                   # its aggregate is metrics.json's closed_loop
+  shards: 4                        # must match dvc.yaml's eval_closed matrix (shard: 0..3)
+  replan_hz: 2.0                   # drive calls per simulated second (divides 10 Hz)
+  controller:                      # pure pursuit + speed PID (lapla.closed_loop.controller)
+    lookahead_min_m: 4.0
+    lookahead_s: 0.6
+    wheelbase_m: 2.47              # MetaDrive's default car
+    max_steer_deg: 40.0
+    kp: 0.4
+    ki: 0.1
+    kd: 0.0
+    integral_limit: 3.0
+    speed_preview_s: 0.3
+    stop_speed: 0.3
+  gif_scenarios: [cl_000, cl_001, cl_002]
+  gif_every: 2
+  server_timeout_s: 30.0
+  output: reports/eval_closed
+
 register:                          # a lapla-planner version per evaluated planner (alias `candidate`)
   planner: models/planner          # its artifact: the exported planner (large weights stay in DVC)
   eval_open: reports/eval_open/metrics.json
