@@ -3,6 +3,7 @@
 # (= `dvc exp run` with one `-S key=value` per leaf below). Set the dataroot to your local copy.
 base:
   device: cuda
+  launcher: torchrun               # one node, 8 processes (see README: Scaling out)
 extract:
   source: nuscenes
   layout:
@@ -18,3 +19,16 @@ prior:
   train:
     steps: 20000
     batch_size: 1024
+vla:                               # settings chosen from docs/memory-plan.md (80 GiB H100/A100)
+  strategy: deepspeed
+  zero_stage: 2                    # LoRA: the frozen bf16 backbone (16.3 GiB) fits replicated
+  devices: 8                       # processes per node
+  backbone:
+    path: /models/emu3-8b          # a local Emu3-8B checkpoint (never downloaded)
+    image_size: 192                # 24 x 25 visual tokens a view: a 4,892-token sequence
+  lora:
+    r: 16
+    alpha: 32.0
+  train:
+    batch_size: 2                 # per device; global batch 16 (1 node(s) x 8 x 2)
+    precision: bf16-mixed
