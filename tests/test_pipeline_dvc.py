@@ -32,9 +32,20 @@ def dvc(repo, *args, check=True, timeout=300):
 
 
 def runs(root: Path) -> list[tuple]:
-    """(run_uuid, status, name) of every run in the project's SQLite store."""
+    """(run_uuid, status, name) of every stage run (not the pipeline parents) in the project's store."""
     with sqlite3.connect(root / "mlflow.db") as db:
-        return db.execute("SELECT run_uuid, status, name FROM runs ORDER BY start_time").fetchall()
+        return db.execute("SELECT run_uuid, status, name FROM runs WHERE run_uuid NOT IN (SELECT run_uuid FROM tags "
+                          "WHERE key = 'lapla.pipeline_key') ORDER BY start_time").fetchall()
+
+
+def parent_runs(root: Path) -> list[str]:
+    with sqlite3.connect(root / "mlflow.db") as db:
+        return [r[0] for r in db.execute("SELECT run_uuid FROM tags WHERE key = 'lapla.pipeline_key'").fetchall()]
+
+
+def run_tags(root: Path, run_id: str) -> dict[str, str]:
+    with sqlite3.connect(root / "mlflow.db") as db:
+        return dict(db.execute("SELECT key, value FROM tags WHERE run_uuid = ?", (run_id,)).fetchall())
 
 
 def run_param(root: Path, run_id: str, key: str) -> str:
@@ -93,6 +104,28 @@ def test_first_repro(repo):
     assert list((root / "mlartifacts").rglob("metrics.json"))  # artifacts of the local store
 
 
+def test_first_repro_parent_and_lineage_match_dvc_lock(repo):
+    from lapla.tracking.lineage import lock_mismatches, params_sha256
+
+    root = repo["root"]
+    record = json.loads((root / "reports" / "extract" / "mlflow_run.json").read_text())
+    assert parent_runs(root) == [record["parent_run_id"]]
+    parent = run_tags(root, record["parent_run_id"])
+    assert parent["lapla.stages_ran"] == "extract" and parent["lapla.pipeline_command"] == "dvc repro extract"
+    assert "finetune" in parent["lapla.stages_cached"].split(",")  # every other stage: not run here
+    tags = run_tags(root, record["run_id"])
+    assert tags["mlflow.parentRunId"] == record["parent_run_id"] and tags["dvc.stage"] == "extract"
+    entry = yaml.safe_load((root / "dvc.lock").read_text())["stages"]["extract"]
+    assert lock_mismatches(tags, entry) == []
+    assert tags["dvc.outs.data/extract"] == next(o["md5"] for o in entry["outs"] if o["path"] == "data/extract")
+    assert tags["dvc.deps.src/lapla/data"].endswith(".dir")
+    assert tags["lapla.params_sha256"] == params_sha256(entry["params"])
+    with sqlite3.connect(root / "mlflow.db") as db:  # the dataset the stage wrote, digest = its DVC md5
+        datasets = db.execute("SELECT d.name, d.digest FROM datasets d JOIN inputs i ON i.source_id = d.dataset_uuid "
+                              "WHERE i.destination_id = ?", (record["run_id"],)).fetchall()
+    assert datasets == [("data/extract", tags["dvc.outs.data/extract"])]
+
+
 def test_second_repro_is_a_noop(repo):
     root = repo["root"]
     before = runs(root)
@@ -122,6 +155,7 @@ def test_param_change_reruns_stage(repo):
     after = runs(root)
     assert len(after) == len(before) + 1 and after[-1][1] == "FINISHED"
     assert run_param(root, after[-1][0], "extract.bicycle.trajectories") == "60"
+    assert len(parent_runs(root)) == 2  # a new pipeline execution
 
 
 def test_exp_run_temp_logs_to_project_store(repo):
@@ -142,6 +176,9 @@ def test_exp_run_temp_logs_to_project_store(repo):
     with sqlite3.connect(root / "mlflow.db") as db:
         tags = dict(db.execute("SELECT key, value FROM tags WHERE run_uuid = ?", (new[0],)).fetchall())
     assert tags.get("dvc.dvc_exp_name") and tags["lapla.stage"] == "extract"
+    with sqlite3.connect(root / "mlflow.db") as db:  # its pipeline run is named after the experiment
+        parent_name = db.execute("SELECT name FROM runs WHERE run_uuid = ?", (tags["mlflow.parentRunId"],)).fetchone()[0]
+    assert parent_name == tags["dvc.dvc_exp_name"]
     # the workspace keeps its own params and results
     assert (root / "params.yaml").read_text() == params_before
     assert not status_changed(repo)

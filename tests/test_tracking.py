@@ -8,14 +8,16 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 import uuid
 from pathlib import Path
 
 import pytest
-from conftest import REPO, git_commit_all, sections, tiny_params, venv_env
+from conftest import REPO, FrameFactory, git_commit_all, sections, tiny_params, venv_env
 from mlflow.tracking import MlflowClient
+from mlflow_store import fresh_store
 
 from lapla.tracking import flatten, stage_run, tracking_uri
 
@@ -72,7 +74,9 @@ def project(tmp_path, monkeypatch):
 @pytest.fixture(scope="module")
 def shared_store(tmp_path_factory):
     """One SQLite store for the tests that do not need a fresh one (creating one takes seconds)."""
-    return tmp_path_factory.mktemp("shared-store")
+    store = tmp_path_factory.mktemp("shared-store")
+    fresh_store(store)
+    return store
 
 
 @pytest.fixture
@@ -193,8 +197,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture
-def postgres_db(request):
+@pytest.fixture(scope="module")
+def postgres_db():
+    """A throwaway PostgreSQL database on the CI machine's server, dropped afterwards."""
     import psycopg
 
     try:
@@ -204,71 +209,231 @@ def postgres_db(request):
     name = f"lapla_test_{uuid.uuid4().hex[:10]}"
     with admin.cursor() as cur:
         cur.execute(f'CREATE DATABASE "{name}"')
-
-    def drop():
-        with admin.cursor() as cur:
-            cur.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-        admin.close()
-
-    request.addfinalizer(drop)
-    return name
+    yield name
+    with admin.cursor() as cur:
+        cur.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    admin.close()
 
 
-@pytest.fixture
-def mlflow_server(postgres_db, tmp_path, request):
-    port = free_port()
-    log = open(tmp_path / "mlflow-server.log", "w")
-    cmd = [str(REPO / ".venv" / "bin" / "mlflow"), "server",
-           "--backend-store-uri", f"postgresql://{PG['user']}@{PG['host']}:{PG['port']}/{postgres_db}",
-           "--default-artifact-root", str(tmp_path / "art"),
-           "--host", "127.0.0.1", "--port", str(port), "--workers", "1"]
-    if not Path(cmd[0]).exists():
-        cmd[0:1] = [sys.executable, "-m", "mlflow"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                            env=venv_env(MLFLOW_SERVER_ENABLE_JOB_EXECUTION="false"))
+class TeamServer:
+    """`mlflow server` with a PostgreSQL backend store and a separate (proxied) artifact root, as
+    README documents it; ``kill()`` and ``start()`` simulate an outage on the same port."""
 
-    def stop():
+    def __init__(self, database: str, workdir: Path):
+        self.workdir, self.port = workdir, free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.backend = f"postgresql://{PG['user']}@{PG['host']}:{PG['port']}/{database}"
+        self.artifacts = workdir / "artifacts"
+        self.proc, self.starts = None, 0
+
+    def start(self, timeout: float = 120) -> float:
+        mlflow_bin = REPO / ".venv" / "bin" / "mlflow"
+        cmd = [str(mlflow_bin)] if mlflow_bin.exists() else [sys.executable, "-m", "mlflow"]
+        cmd += ["server", "--backend-store-uri", self.backend, "--artifacts-destination", str(self.artifacts),
+                "--host", "127.0.0.1", "--port", str(self.port), "--workers", "1"]
+        self.starts += 1
+        log = open(self.workdir / f"server-{self.starts}.log", "w")
+        env = venv_env(MLFLOW_SERVER_ENABLE_JOB_EXECUTION="false")
+        env.pop("MLFLOW_TRACKING_URI", None)
+        self.proc = subprocess.Popen(cmd, cwd=self.workdir, stdout=log, stderr=subprocess.STDOUT,
+                                     start_new_session=True, env=env)
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                with urllib.request.urlopen(f"{self.url}/health", timeout=2) as r:
+                    if r.status == 200:
+                        return time.monotonic()
+            except OSError:
+                pass
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                text = (self.workdir / f"server-{self.starts}.log").read_text()[-3000:]
+                pytest.fail(f"mlflow server did not come up:\n{text}")
+            time.sleep(0.3)
+
+    def kill(self, sig: int = 9) -> None:
+        if self.proc is None:
+            return
         try:
-            os.killpg(proc.pid, 15)
-            proc.wait(timeout=15)
+            os.killpg(self.proc.pid, sig)
+            self.proc.wait(timeout=15)
         except ProcessLookupError:
             pass
         except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, 9)
-            proc.wait()
-        log.close()
+            os.killpg(self.proc.pid, 9)
+            self.proc.wait()
+        self.proc = None
 
-    request.addfinalizer(stop)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 90
-    while True:
-        try:
-            with urllib.request.urlopen(f"{url}/health", timeout=2) as r:
-                if r.status == 200:
-                    break
-        except OSError:
-            pass
-        if proc.poll() is not None or time.monotonic() > deadline:
-            pytest.fail(f"mlflow server did not come up:\n{(tmp_path / 'mlflow-server.log').read_text()[-3000:]}")
-        time.sleep(0.5)
-    return url
+
+@pytest.fixture(scope="module")
+def team_server(postgres_db, tmp_path_factory):
+    server = TeamServer(postgres_db, tmp_path_factory.mktemp("team-server"))
+    server.start()
+    yield server
+    server.kill(15)
 
 
 @pytest.mark.slow
-def test_team_mode_postgres_server(project, mlflow_server, monkeypatch):
+def test_team_mode_postgres_server(project, team_server, monkeypatch):
+    """A tiny pipeline (a parent run, three stages) through the team server: runs, params, the
+    lapla-prior and lapla-planner registrations and the gated champion, read back over REST."""
     import mlflow
+    from test_vla_common import write_prior
+
+    from lapla.config import validate_section
+    from lapla.tracking import promote
+    from lapla.tracking.registry import register_artifact
 
     root, base, params = project
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", mlflow_server)
+    url = team_server.url
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", url)
+    monkeypatch.setenv("LAPLA_PIPELINE_KEY", f"team-{uuid.uuid4().hex[:8]}")
+    monkeypatch.setenv("DVC_STAGE", "extract")
     with stage_run("extract", base, params) as run:
         mlflow.log_metric("frames", 14)
     record = json.loads((root / "reports" / "extract" / "mlflow_run.json").read_text())
-    assert record["tracking_uri"] == mlflow_server and record["run_id"] == run.info.run_id
+    assert record["tracking_uri"] == url and record["run_id"] == run.info.run_id and record["parent_run_id"]
     assert not (root / "mlflow.db").exists() and not (root / "mlartifacts").exists()
-    client = MlflowClient(tracking_uri=mlflow_server)
-    got = client.get_run(record["run_id"])
+    monkeypatch.setenv("DVC_STAGE", "freeze")
+    prior = write_prior(root / "prior_build")
+    with stage_run("freeze", base, {"freeze": {"registered_model": "lapla-prior"}}):
+        mlflow.log_artifacts(str(prior), artifact_path="prior")
+        register_artifact("lapla-prior", "prior", "a" * 64, "candidate")
+    monkeypatch.setenv("DVC_STAGE", "promote")
+    with stage_run("promote", base, {"promote": {"dry_run": False}}) as promote_run:
+        client = MlflowClient()
+        client.create_registered_model("lapla-planner")
+        tags = {"lapla.artifact_digest": "d" * 64, "lapla.eval_open": "present", "lapla.eval_closed": "present",
+                "lapla.eval_open.planner_digest": "d" * 64, "lapla.eval_closed.planner_digest": "d" * 64,
+                "open_loop/uniad/l2_3s": "1.2", "closed_loop/success_rate": "70.0",
+                "closed_loop/fault_collision_rate": "3.0"}
+        mlflow.log_text("{}", "planner/config.json")  # stands in for the pyfunc model (tested on SQLite)
+        source, run_id = mlflow.get_artifact_uri("planner"), promote_run.info.run_id
+        v1 = client.create_model_version("lapla-planner", source, run_id=run_id, tags=tags)
+        gates = validate_section("promote", {}).gates
+        decision = promote.promote(client, "lapla-planner", gates, version=v1.version)
+        worse = client.create_model_version("lapla-planner", source, run_id=run_id,
+                                            tags={**tags, "closed_loop/success_rate": "40.0"})
+        refused = promote.promote(client, "lapla-planner", gates, version=worse.version)
+    assert decision["decision"] == "promoted" and refused["decision"] == "refused"
+
+    rest = MlflowClient(tracking_uri=url)  # what a teammate's client sees
+    got = rest.get_run(record["run_id"])
     assert got.info.status == "FINISHED" and got.data.metrics == {"frames": 14.0}
     assert got.data.params["extract.metadrive.train_maps"] == "1"
     assert got.data.params["extract.cameras.1.name"] == "CAM_FRONT_LEFT"
     assert got.data.tags["lapla.stage"] == "extract"
-    assert client.get_experiment_by_name("lapla").experiment_id == record["experiment_id"]
+    assert rest.get_experiment_by_name("lapla").experiment_id == record["experiment_id"]
+    parent = rest.get_run(record["parent_run_id"])
+    assert parent.data.tags["lapla.stages_ran"] == "extract,freeze,promote" and parent.info.status == "FINISHED"
+    kids = rest.search_runs([record["experiment_id"]], f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'")
+    assert {k.data.tags["lapla.stage"] for k in kids} == {"extract", "freeze", "promote"}
+    assert {m.name for m in rest.search_registered_models()} == {"lapla-prior", "lapla-planner"}
+    assert str(rest.get_model_version_by_alias("lapla-prior", "candidate").version) == "1"
+    champion = rest.get_model_version_by_alias("lapla-planner", "champion")
+    assert str(champion.version) == str(v1.version) and champion.tags["lapla.promotion.decision"] == "promoted"
+    assert rest.get_model_version("lapla-planner", worse.version).tags["lapla.promotion.decision"] == "refused"
+    artifacts = list(team_server.artifacts.rglob("model.safetensors"))
+    assert artifacts, "the prior's artifacts went to the server's artifact root"
+
+
+@pytest.mark.slow
+def test_training_survives_a_server_outage(tmp_path, team_server, monkeypatch):
+    """Kill the team server early in a tiny fine-tune and bring it back only after training ended:
+    training runs on (asynchronous logging), and every logged step is in the run afterwards (the
+    batches MLflow gave up on during the outage are re-sent when the stage ends)."""
+    import lightning as L
+    from test_vla_common import vla_params, write_dataset, write_prior
+
+    from lapla.config import validate_section
+    from lapla.tracking import lightning_logger
+    from lapla.vla.module import fit_vla
+
+    factory = FrameFactory()
+    data, prior = write_dataset(tmp_path / "data", factory), write_prior(tmp_path)
+    params = vla_params(tmp_path, data, train={"steps": 12})
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", team_server.url)
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "1")  # give up quickly: the re-send path must save them
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", "1")
+    base = validate_section("base", {})
+    events: dict[str, float] = {}
+
+    class Outage(L.Callback):
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+            step = trainer.global_step
+            trainer.logger.log_metrics({"outage/step": float(step)}, step=step)
+            if step == 3:
+                team_server.kill()
+                events["killed"] = time.monotonic()
+
+    def restart_after_training():
+        while "trained" not in events:
+            time.sleep(0.1)
+        events["back"] = team_server.start()
+
+    restarter = threading.Thread(target=restart_after_training, daemon=True)
+    restarter.start()
+    with stage_run("finetune", base, {"vla": params.model_dump()}) as run:
+        logger = lightning_logger(run)
+        result = fit_vla(params, factory.layout, str(prior), 0, logger=logger, callbacks=[Outage()],
+                         log=lambda *_: None)
+        events["trained"] = time.monotonic()
+    restarter.join(120)
+    assert result["global_step"] == 12
+    assert events["killed"] < events["trained"] < events["back"]  # the whole rest of training ran during the outage
+    assert logger._mlflow_client.resent > 0  # MLflow gave up on some batches; they were re-sent
+    client = MlflowClient(team_server.url)
+    history = client.get_metric_history(run.info.run_id, "outage/step")
+    assert {m.step for m in history} == set(range(1, 13))
+    assert {m.step for m in client.get_metric_history(run.info.run_id, "train/loss")} >= {4, 9}
+    got = client.get_run(run.info.run_id)
+    assert got.info.status == "FINISHED" and got.data.params["vla.train.steps"] == "12"
+    runs = client.search_runs([got.info.experiment_id], "attributes.run_name = 'finetune'")
+    assert [r.info.run_id for r in runs] == [run.info.run_id]  # Lightning opened no run of its own
+
+
+def test_unreachable_server_fails_fast(project, monkeypatch):
+    root, base, params = project
+    for uri, named in ((f"http://127.0.0.1:{free_port()}", None),
+                       ("postgresql://lapla:secret@127.0.0.1:1/mlflow", "postgresql://lapla:***@127.0.0.1:1/mlflow")):
+        monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+        start = time.monotonic()
+        with pytest.raises(SystemExit) as info:
+            with stage_run("extract", base, params):
+                pytest.fail("the stage body must not run")
+        assert time.monotonic() - start < 15
+        message = str(info.value.code)
+        assert message.startswith("extract: ") and (named or uri) in message and "unreachable" in message
+        assert "secret" not in message
+    assert not (root / "reports" / "extract" / "mlflow_run.json").exists()
+
+
+# ------------------------------------------------------------------ the parent run, in process
+
+def test_stage_runs_nest_under_one_parent(shared, monkeypatch):
+    root, base, params, store = shared
+    key = f"key-{uuid.uuid4().hex[:8]}"
+    monkeypatch.setenv("LAPLA_PIPELINE_KEY", key)
+    monkeypatch.setenv("DVC_EXP_NAME", "quick-fox")
+    ids = []
+    for stage in ("extract", "prior"):
+        monkeypatch.setenv("DVC_STAGE", stage)
+        with stage_run(stage, base, params) as run:
+            ids.append(run.info.run_id)
+    monkeypatch.setenv("DVC_STAGE", "freeze")
+    with pytest.raises(RuntimeError):
+        with stage_run("freeze", base, params) as run:
+            ids.append(run.info.run_id)
+            raise RuntimeError("boom")
+    client = local_client(store)
+    runs = [client.get_run(i) for i in ids]
+    parents = {r.data.tags["mlflow.parentRunId"] for r in runs}
+    assert len(parents) == 1
+    parent = client.get_run(parents.pop())
+    assert parent.info.run_name == "quick-fox" and parent.data.tags["lapla.pipeline_key"] == key
+    assert parent.data.tags["lapla.stages_ran"] == "extract,prior"
+    assert parent.data.tags["lapla.stages_failed"] == "freeze" and parent.info.status == "FAILED"
+    assert [r.data.tags["dvc.stage"] for r in runs] == ["extract", "prior", "freeze"]
+    assert runs[0].data.tags["lapla.lineage"].startswith("none")  # no DVC project here
+    record = json.loads((root / "reports" / "prior" / "mlflow_run.json").read_text())
+    assert record["parent_run_id"] == parent.info.run_id

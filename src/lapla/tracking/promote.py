@@ -108,7 +108,7 @@ def evaluate(candidate, champion, gates) -> list[dict]:
                   f"closed-loop success rate {sr:.2f} % {'>=' if sr >= need else '<'} champion v{champion.version}'s "
                   f"{champ_sr:.2f} % + margin {gates.sr_margin}", value=sr, champion=champ_sr, margin=gates.sr_margin,
                   champion_version=int(champion.version))
-    if champion is not None and champion.version == candidate.version:
+    if champion is not None and str(champion.version) == str(candidate.version):
         check("not_champion_already", False, f"v{candidate.version} is the champion already")
     return checks
 

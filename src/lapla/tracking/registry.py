@@ -92,8 +92,8 @@ def read_eval_open(path: str | Path, variant: str) -> dict | None:
     if label not in rows:
         raise RegistrationError(f"{path}: no row {label!r} (rows: {sorted(rows)})")
     _number(path, data, "rows", label, "uniad", "l2_3s")
-    row = {k: v for k, v in rows[label].items() if k != "per_step"}
-    return {"planner_digest": digest, "metrics": flatten_metrics(row, prefix="open_loop"), "run_id": _run_id_beside(path)}
+    metrics = {k: v for k, v in flatten_metrics(rows[label], prefix="open_loop").items() if "/per_step/" not in k}
+    return {"planner_digest": digest, "metrics": metrics, "run_id": _run_id_beside(path)}
 
 
 def read_eval_closed(path: str | Path) -> dict | None:
