@@ -1,0 +1,57 @@
+"""scripts/gpu_smoke.sh without a GPU: the shell script parses, its --dry-run runs (the DeepSpeed
+strategy it would use on CUDA, the mid preset's size and FLOPs), and the throughput code runs a
+few steps of the tiny preset on CPU with the FLOPs count checked by hand."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+
+import pytest
+from conftest import REPO, venv_env
+
+SCRIPT = REPO / "scripts" / "gpu_smoke.sh"
+
+
+@pytest.fixture(scope="module")
+def smoke():
+    spec = importlib.util.spec_from_file_location("gpu_smoke", REPO / "scripts" / "gpu_smoke.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_shell_script_parses_and_dry_runs():
+    subprocess.run(["bash", "-n", str(SCRIPT)], check=True)
+    proc = subprocess.run(["bash", str(SCRIPT), "--dry-run", "--steps", "5", "out-x"], capture_output=True, text=True,
+                          env=venv_env(OMP_NUM_THREADS="1"), timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    plan = json.loads(proc.stdout[: proc.stdout.rindex("}") + 1])
+    assert plan["finetune_strategy"] == "DeepSpeedStrategy" and plan["zero_stage"] == 2
+    assert 1.1e9 < plan["mid_parameters"] < 1.4e9
+    assert "gpu_smoke.py throughput --device cuda --preset mid --steps 5 --out out-x" in proc.stdout
+    assert not (REPO / "out-x").exists()
+
+
+def test_peak_table(smoke, monkeypatch):
+    monkeypatch.delenv("PEAK_TFLOPS", raising=False)
+    assert smoke.peak_tflops("NVIDIA H100 80GB HBM3") == 989.0
+    assert smoke.peak_tflops("NVIDIA H100 PCIe") == 756.0
+    assert smoke.peak_tflops("NVIDIA A100-SXM4-80GB") == 312.0
+    assert smoke.peak_tflops("Some Future GPU") is None
+    monkeypatch.setenv("PEAK_TFLOPS", "123")
+    assert smoke.peak_tflops("Some Future GPU") == 123.0
+
+
+def test_throughput_runs_on_cpu(smoke, tmp_path):
+    r = smoke.throughput(tmp_path, "cpu", "tiny", steps=2, warmup=1)
+    assert r["ok"] and r["tokens_per_s"] > 0 and r["mfu"] is None
+    p = smoke.PRESETS["tiny"]
+    h, f, L, v, kv = p["hidden_size"], p["intermediate_size"], p["num_hidden_layers"], p["vocab_size"], 2
+    head_dim = h // p["num_attention_heads"]
+    # per layer: q, o (h x h), k, v (h x kv*head_dim), gate/up/down (h x f), two RMSNorm weights
+    layer = 2 * h * h + 2 * h * kv * head_dim + 3 * h * f + 2 * h
+    n = L * layer + v * h  # + the LM head
+    assert r["model_flops_per_token"] == 4 * n + 8 * L * p["seq"] * h
+    assert r["parameters_trained"] == 16 * L * (2 * (h + h) + 2 * (h + kv * head_dim))  # LoRA r = 16
