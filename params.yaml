@@ -3,6 +3,11 @@
 base:
   seed: 0
   device: cpu                      # cpu | cuda | npu | auto
+  launcher: local                  # training stages: local | torchrun | deepspeed | slurm (README: Scaling out)
+  launch:                          # processes per node: vla.devices
+    nnodes: 1
+    master_addr: 127.0.0.1         # MASTER_ADDR, MASTER_PORT, NODE_RANK in the environment win
+    master_port: 29500
   tracking_uri: sqlite:///mlflow.db  # MLFLOW_TRACKING_URI overrides (a team server)
   experiment: lapla
   data_dir: data
