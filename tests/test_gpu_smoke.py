@@ -5,7 +5,6 @@ few steps of the tiny preset on CPU with the FLOPs count checked by hand."""
 from __future__ import annotations
 
 import importlib.util
-import json
 import subprocess
 
 import pytest
@@ -22,16 +21,21 @@ def smoke():
     return module
 
 
-def test_shell_script_parses_and_dry_runs():
+def test_shell_script_parses_and_dry_runs(smoke, tmp_path, monkeypatch):
     subprocess.run(["bash", "-n", str(SCRIPT)], check=True)
+    # the shell part with a stand-in interpreter (echo): its arguments and the commands it prints
     proc = subprocess.run(["bash", str(SCRIPT), "--dry-run", "--steps", "5", "out-x"], capture_output=True, text=True,
-                          env=venv_env(OMP_NUM_THREADS="1"), timeout=300)
+                          env=venv_env(PYTHON="/bin/echo"), timeout=60, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    plan = json.loads(proc.stdout[: proc.stdout.rindex("}") + 1])
+    lines = proc.stdout.splitlines()
+    assert lines[0] == "scripts/gpu_smoke.py plan"
+    assert lines[-1] == "would run: /bin/echo scripts/gpu_smoke.py throughput --device cuda --preset mid --steps 5 --out out-x"
+    assert not (REPO / "out-x").exists()
+    # the Python part of --dry-run: the DeepSpeed strategy on CUDA and the mid preset, no device
+    monkeypatch.setenv("DS_ACCELERATOR", "cpu")  # restored after the test (plan() only sets a default)
+    plan = smoke.plan()
     assert plan["finetune_strategy"] == "DeepSpeedStrategy" and plan["zero_stage"] == 2
     assert 1.1e9 < plan["mid_parameters"] < 1.4e9
-    assert "gpu_smoke.py throughput --device cuda --preset mid --steps 5 --out out-x" in proc.stdout
-    assert not (REPO / "out-x").exists()
 
 
 def test_peak_table(smoke, monkeypatch):
