@@ -8,6 +8,7 @@ reports/eval_closed/shards/<row>-<shard>/{scenarios.csv, timing.json, gifs/, mlf
 
 from __future__ import annotations
 
+import signal
 import sys
 
 from lapla.config import sections_or_exit
@@ -21,6 +22,9 @@ def main(argv: list[str]) -> int:
               file=sys.stderr)
         return 2
     row, shard = argv[0], int(argv[1])
+    # SIGTERM (a stopped `dvc repro`, a CI timeout) unwinds like Ctrl-C: the server child is stopped,
+    # the half-written shard folder removed and the MLflow run marked failed
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
 
     import mlflow
 

@@ -15,8 +15,9 @@ keeps tracking the last plan at the simulator's 10 Hz.
   plan that (almost) stops - target below ``stop_speed`` - holds the brake once the car is slow.
 
 The gains are params (``eval_closed.controller``); the defaults were tuned on MetaDrive's default
-vehicle (wheelbase 2.47 m): a step from 0 to 8 m/s settles within ~3 s, and a 30 m radius curve is
-tracked within ~0.3 m (tests/test_closed_loop_controller.py checks both).
+vehicle (wheelbase 2.47 m): tracking a perfect plan (along the route at 8 m/s, replanned at 2 Hz)
+the car stays within 0.07 m (mean) / 0.1 m (worst) of a curve and 0.1 m / 0.4 m of a roundabout, at
+8.0 m/s; a standing plan brings it to a stop (tests/test_closed_loop_controller.py checks these).
 """
 
 from __future__ import annotations

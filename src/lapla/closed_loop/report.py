@@ -50,7 +50,9 @@ def collect(params, root: str | Path) -> dict:
         for shard in range(params.shards):
             d = shard_dir(root, row, shard)
             if not (d / "scenarios.csv").is_file() or not (d / "timing.json").is_file():
-                problems.append(f"{row}: shard {shard} is missing ({d} has no scenarios.csv / timing.json)")
+                ids = [sc.id for sc in sset.shard(shard, params.shards)]
+                problems.append(f"{row}: shard {shard} is missing ({d} has no scenarios.csv / timing.json; "
+                                f"its scenarios: {', '.join(ids)})")
                 continue
             timing = json.loads((d / "timing.json").read_text())
             if timing.get("scenario_file_version") != sset.version:

@@ -28,6 +28,7 @@ call so that the report can give p50/p99 and the share of gRPC + serving overhea
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -77,7 +78,8 @@ class Rollout:
     frames: list = field(default_factory=list)  # top-down RGB frames (settings.gif)
 
 
-def _install_handover():
+@functools.cache
+def _handover_policy():
     from metadrive.policy.idm_policy import IDMPolicy
 
     class HandoverPolicy(IDMPolicy):
@@ -102,7 +104,7 @@ def make_env(scenario, steps: int):
 
     BaseEngine.try_pull_asset = lambda self: None  # the no-render path needs no assets
     return MetaDriveEnv(dict(
-        use_render=False, agent_policy=_install_handover(), start_seed=scenario.map_seed, num_scenarios=1,
+        use_render=False, agent_policy=_handover_policy(), start_seed=scenario.map_seed, num_scenarios=1,
         traffic_density=scenario.traffic_density, map=scenario.map, horizon=steps + 10, out_of_road_done=False,
         crash_vehicle_done=False, crash_object_done=False, crash_human_done=False, log_level=50))
 

@@ -81,10 +81,14 @@ def run_shard(params, row: str, shard: int, out_dir: str | Path, progress: bool 
         planner_dir = resolve_planner(params.planners[row])
         timing["planner"], timing["planner_digest"] = str(params.planners[row]), artifact_digest(planner_dir)
         t0 = time.perf_counter()
-        with ServerProcess(planner_dir, host="127.0.0.1", port=0) as server:
+        server = ServerProcess(planner_dir, host="127.0.0.1", port=0)
+        try:  # not `with`: an interrupt while the server starts up must stop it too
+            server.start()
             timing["server_start_s"] = time.perf_counter() - t0
             with DriverClient(server, timeout_s=params.server_timeout_s) as client:
                 drive_all(PlannerLink(client, planner_dir))
+        finally:
+            server.__exit__(None, None, None)  # stop it (SIGTERM, then SIGKILL) and remove its stderr file
     timing["wall_s"] = time.perf_counter() - start
     write_rows(rows, out / "scenarios.csv")
     (out / "timing.json").write_text(json.dumps(timing, indent=1))
