@@ -76,8 +76,9 @@ def finetune(out: Path, device: str, steps: int = 6) -> dict:
     factory = FrameFactory()
     data = write_dataset(out / "data", factory, n_train=16, n_val=4)
     prior = write_prior(out)
+    precision = "bf16-mixed" if device != "cpu" else "32-true"
     params = vla_params(out, data, strategy="deepspeed", zero_stage=2,
-                        train={"steps": steps, "batch_size": 4, "precision": "bf16-mixed" if device != "cpu" else "32-true"})
+                        train={"steps": steps, "batch_size": 4, "precision": precision})
 
     class Probe(L.Callback):
         losses: list[float] = []

@@ -77,7 +77,8 @@ def count(cfg, vla, prior_latent: int, future_steps: int) -> dict:
         wide = d * vla.hidden_mult
         n = vla.num_candidates
         heads = {"queries": future_steps * d,
-                 "phi_hist": sum(p.numel() for p in MLP(prior_latent if vla.variant != "M1" else 3, wide, d).parameters())}
+                 "phi_hist": sum(p.numel() for p in MLP(prior_latent if vla.variant != "M1" else 3, wide,
+                                                         d).parameters())}
         if vla.variant == "M1":
             heads["head"] = sum(p.numel() for p in MLP(d, wide, 3).parameters())
         else:

@@ -146,7 +146,7 @@ def sbatch_script(base, device: str, devices: int, script: str, args: list[str],
     lines += ["set -euo pipefail", f"cd {shlex.quote(str(Path.cwd()))}",
               'LAPLA_HEAD_NODE=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)',
               "export LAPLA_HEAD_NODE", *(f"export {k}={shlex.quote(v)}" for k, v in sorted(env.items())),
-              f"export MASTER_ADDR=$LAPLA_HEAD_NODE",
+              "export MASTER_ADDR=$LAPLA_HEAD_NODE",
               # the single quotes keep $SLURM_NODEID for the task's own shell (one value per node)
               f"srun --kill-on-bad-exit=1 bash -c {shlex.quote(quoted)}"]
     return "\n".join(lines) + "\n"
