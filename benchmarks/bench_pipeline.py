@@ -57,8 +57,7 @@ def noop(repo: Path, runs: int = 3) -> dict:
     """Timed no-op ``dvc repro`` runs, only when ``dvc status`` says everything is up to date."""
     status_s, proc = _dvc(repo, "status", "--json")
     if proc.returncode != 0:
-        return {"measured": False, "reason": f"dvc status failed: {proc.stderr.strip()[-300:]}",
-                "status_s": status_s}
+        return {"measured": False, "reason": _failure("dvc status", proc), "status_s": status_s}
     changed = sorted(json.loads(proc.stdout or "{}"))
     if changed:
         return {"measured": False, "status_s": status_s, "out_of_date": changed,
@@ -68,13 +67,19 @@ def noop(repo: Path, runs: int = 3) -> dict:
     for _ in range(runs):
         seconds, proc = _dvc(repo, "repro")
         if proc.returncode != 0:
-            return {"measured": False, "reason": f"dvc repro failed: {proc.stderr.strip()[-300:]}",
-                    "status_s": status_s}
+            return {"measured": False, "reason": _failure("dvc repro", proc), "status_s": status_s}
         if RUNNING.search(proc.stdout):  # something changed between status and repro: not a no-op
             return {"measured": False, "status_s": status_s,
                     "reason": f"dvc repro ran stages {RUNNING.findall(proc.stdout)} (inputs changed meanwhile)"}
         times.append(seconds)
     return {"measured": True, "runs": runs, "s": stats(times), "status_s": status_s}
+
+
+def _failure(what: str, proc: subprocess.CompletedProcess) -> str:
+    text = (proc.stderr or proc.stdout).strip()
+    if "rwlock" in text or "is busy" in text:
+        return f"{what}: another dvc process holds the project's lock (a repro is running)"
+    return f"{what} failed: {text.splitlines()[0][:200] if text else f'exit code {proc.returncode}'}"
 
 
 def stage_records(repo: Path) -> list[tuple[str, Path]]:
@@ -84,7 +89,9 @@ def stage_records(repo: Path) -> list[tuple[str, Path]]:
     with Repo(str(repo)) as r:
         out = []
         for stage in r.index.stages:
-            found = [str(o.def_path) for o in stage.outs if str(o.def_path).endswith("mlflow_run.json")]
+            paths = [str(o.def_path) for o in stage.outs]
+            found = [p for p in paths if p.endswith("mlflow_run.json")]
+            found += [f"{p}/mlflow_run.json" for p in paths if not Path(p).suffix]  # a folder out records inside
             if found:
                 out.append((stage.addressing, repo / found[0]))
         return out

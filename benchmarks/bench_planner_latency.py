@@ -1,23 +1,25 @@
 """Planner latency: LaPla's one parallel pass vs the ar_tokens baseline's T-step decoding, and the
 cost of Best-of-N (N = vla.candidates vs N = 1). Items 1 and 2 of the benchmarks.
 
-Three configurations, each with its own backbone shared by all planners of the configuration
-(untrained: latency does not depend on the weights):
+Three configurations, the planners of each on one backbone (untrained: latency does not depend
+on the weights):
 
 * ``tiny``: the repo's default (params.yaml: ``vla`` on the ``extract`` layout, a prior of the
   ``prior`` section's shape), exported and loaded back with ``Planner.load`` exactly as the
   pipeline's artifact is;
 * ``mid_short`` / ``mid_long``: a randomly initialised Emu3 text model of ~115M parameters
   (:data:`MID`), built from config in code, on the tiny default's visual context (336 visual
-  tokens) and on a 2.6x longer one (80 px views: 880 visual tokens); in-memory planners, 4 and 3
-  timed runs after one warm-up (a forward takes seconds on one core).
+  tokens) and on a 2.6x longer one (80 px views: 880 visual tokens); in-memory planners on one
+  shared random backbone, 4 timed runs after one warm-up (a forward takes seconds on one core);
+  the long context times LaPla N = ``vla.candidates`` and ar_tokens only.
 
 Per configuration: LaPla M3 with N = ``vla.candidates`` (20), LaPla M3 with N = 1
 (``deterministic``) and ``ar_tokens`` (greedy, one prefill + T-1 KV-cached steps; K-Disk
 codebook on synthetic futures) plan the same observation (8 random 128 x 128 views, the same
 context for all three), round-robin after a warm-up. Timed: ``model`` (the forward on a prepared
-batch: what differs between the planners), ``plan`` (tiny only: the whole ``Planner.plan``,
-image tokenization included) and ``batch`` (image tokenization + history, shared), and
+batch: what differs between the planners; tiny: 100 runs), ``plan`` (tiny only, 30 runs: the
+whole ``Planner.plan``, image tokenization included), ``batch`` (image tokenization + history,
+shared), and
 ``ar_prefill`` (ar_tokens' context pass alone), which splits the AR time into the prefill and the
 T-1 decoding steps; the tiny configuration also times ar_tokens without the KV cache (T full
 passes: the ceiling of the ratio).
@@ -166,18 +168,22 @@ def export_planners(tmp: Path, params_file: str, smoke: bool = False, names=None
     return {"dirs": dirs, "planners": planners, "layout": layout, "params": base}
 
 
-def memory_planners(tmp: Path, params_file: str, backbone: dict, smoke: bool = False) -> dict:
-    """Planners on a backbone built from config in code, in memory (no artifact)."""
+def memory_planners(tmp: Path, params_file: str, backbone: dict, smoke: bool = False, shared=None,
+                    skip=()) -> dict:
+    """Planners on a backbone built from config in code, in memory (no artifact). ``shared``: the
+    (backbone, tokenizer) of an earlier call to reuse (the image size does not change the
+    backbone's weights, only the number of visual tokens); ``skip``: variants left out."""
     from lapla.vla.planner import Planner
 
     layout, pr, base = settings(params_file, backbone, smoke=smoke)
     prior_path = build_prior(tmp, layout, pr)
-    bb, tok = build_backbone(base, layout)
+    bb, tok = shared or build_backbone(base, layout)
     planners = {}
     for name, params in variants(base).items():
-        model = make_model(params, layout, bb, tok, prior_path)
-        planners[name] = Planner(model, params, layout, model.emu, {})
-    return {"planners": planners, "layout": layout, "params": base}
+        if name not in skip:
+            model = make_model(params, layout, bb, tok, prior_path)
+            planners[name] = Planner(model, params, layout, model.emu, {})
+    return {"planners": planners, "layout": layout, "params": base, "backbone": (bb, tok)}
 
 
 def observation(layout, seed: int = 0, encoded: bool = False) -> dict:
@@ -196,8 +202,10 @@ def observation(layout, seed: int = 0, encoded: bool = False) -> dict:
     return {"images": images, "ego_history": hist, "command": "straight", "speed": 5.0}
 
 
-def time_config(built: dict, runs: int, warmup: int, with_plan: bool, no_cache: bool) -> dict:
-    """Round-robin timings of one configuration's planners (see the module docstring)."""
+def time_config(built: dict, runs: int, warmup: int, plan_runs: int = 0, no_cache: bool = False) -> dict:
+    """Round-robin timings of one configuration's planners (see the module docstring): the model
+    forwards (and ar_tokens' prefill) ``runs`` times; with ``plan_runs``, the whole ``plan`` calls
+    (and the shared ``batch``) in a second round-robin."""
     import torch
 
     planners, layout = built["planners"], built["layout"]
@@ -208,43 +216,48 @@ def time_config(built: dict, runs: int, warmup: int, with_plan: bool, no_cache: 
         assert all(torch.equal(b[f], ref[f]) for f in b), k
     ar = planners["ar_tokens"].model
     emb, mask, _ = ar.context(ref)
-    fns = {"batch": lambda: planners["ar_tokens"].batch(obs)}
-    for k, p in planners.items():
-        fns[f"{k}/model"] = (lambda p=p, b=batches[k]: p.model(b))
-        if with_plan:
-            fns[f"{k}/plan"] = (lambda p=p: p.plan(obs))
+    fns = {f"{k}/model": (lambda p=p, b=batches[k]: p.model(b)) for k, p in planners.items()}
     fns["ar_tokens/prefill"] = lambda: ar.text_model(inputs_embeds=emb, attention_mask=mask, use_cache=True)
     if no_cache:
         fns["ar_tokens_no_cache/model"] = lambda: ar.generate(ref, use_cache=False)
+    plan_fns = {f"{k}/plan": (lambda p=p: p.plan(obs)) for k, p in planners.items()}
+    plan_fns["batch"] = lambda: planners["ar_tokens"].batch(obs)
     with torch.no_grad():
         for k, p in planners.items():  # every planner answers in the right shape
             out = p.plan(obs)
             assert out["plan"].shape == (layout.future_steps, 3), k
         times = round_robin(fns, runs, warmup)
+        if plan_runs:
+            times.update(round_robin(plan_fns, plan_runs, warmup))
+        else:
+            times["batch"] = round_robin({"batch": plan_fns["batch"]}, max(1, runs), 1)["batch"]
     timed = {k: stats(v) for k, v in times.items()}
-    seq = planners["ar_tokens"].model.seq
-    text = ar.text_model
-    counts = {"text_model": sum(p.numel() for n, p in text.named_parameters() if "lora_" not in n and "new_rows" not in n),
-              "backbone": planners["lapla_n1"].model.parameter_counts()["backbone"]}
+    seq = ar.seq
+    counts = {"text_model": sum(p.numel() for n, p in ar.text_model.named_parameters()
+                                if "lora_" not in n and "new_rows" not in n),
+              "backbone": ar.parameter_counts()["backbone"]}
     n = built["params"].candidates
     lap, one = f"lapla_n{n}", "lapla_n1"
-    out = {"runs": runs, "warmup": warmup, "candidates": n, "future_steps": layout.future_steps,
-           "sequence_tokens": seq.prefix_length, "visual_tokens": seq.n_visual, "context_tokens": seq.query_start,
-           "parameters": counts, "backbone": built["params"].backbone.model_dump(include={
+    out = {"runs": runs, "plan_runs": plan_runs, "warmup": warmup, "planners": sorted(planners), "candidates": n,
+           "future_steps": layout.future_steps, "sequence_tokens": seq.prefix_length, "visual_tokens": seq.n_visual,
+           "context_tokens": seq.query_start, "parameters": counts,
+           "backbone": built["params"].backbone.model_dump(include={
                "hidden_size", "intermediate_size", "num_layers", "num_heads", "image_size", "vq_levels"}),
            "ms": timed, "ratios": {}}
-    r = out["ratios"]
+    r, ms = out["ratios"], timed
+
+    def put(key, a, b, q):
+        if a in ms and b in ms:
+            r[key] = ratio(ms[a], ms[b], q)
+
     for q in ("p50", "p99"):
-        r[f"ar_over_lapla_n{n}_model_{q}"] = ratio(timed["ar_tokens/model"], timed[f"{lap}/model"], q)
-        r[f"ar_over_lapla_n1_model_{q}"] = ratio(timed["ar_tokens/model"], timed[f"{one}/model"], q)
-        r[f"n{n}_over_n1_model_{q}"] = ratio(timed[f"{lap}/model"], timed[f"{one}/model"], q)
-        if with_plan:
-            r[f"ar_over_lapla_n{n}_plan_{q}"] = ratio(timed["ar_tokens/plan"], timed[f"{lap}/plan"], q)
-            r[f"n{n}_over_n1_plan_{q}"] = ratio(timed[f"{lap}/plan"], timed[f"{one}/plan"], q)
-        if no_cache:
-            r[f"ar_no_cache_over_lapla_n{n}_model_{q}"] = ratio(timed["ar_tokens_no_cache/model"],
-                                                                timed[f"{lap}/model"], q)
-    pre, arm = timed["ar_tokens/prefill"]["p50"], timed["ar_tokens/model"]["p50"]
+        put(f"ar_over_lapla_n{n}_model_{q}", "ar_tokens/model", f"{lap}/model", q)
+        put(f"ar_over_lapla_n1_model_{q}", "ar_tokens/model", f"{one}/model", q)
+        put(f"n{n}_over_n1_model_{q}", f"{lap}/model", f"{one}/model", q)
+        put(f"ar_over_lapla_n{n}_plan_{q}", "ar_tokens/plan", f"{lap}/plan", q)
+        put(f"n{n}_over_n1_plan_{q}", f"{lap}/plan", f"{one}/plan", q)
+        put(f"ar_no_cache_over_lapla_n{n}_model_{q}", "ar_tokens_no_cache/model", f"{lap}/model", q)
+    pre, arm = ms["ar_tokens/prefill"]["p50"], ms["ar_tokens/model"]["p50"]
     out["ar_split_ms"] = {"prefill_p50": pre, "per_decoding_step_p50": (arm - pre) / max(1, layout.future_steps - 1)}
     return out
 
@@ -252,23 +265,26 @@ def time_config(built: dict, runs: int, warmup: int, with_plan: bool, no_cache: 
 def run(opts: Options) -> dict:
     import torch
 
-    runs, warmup = (3, 1) if opts.smoke else (30, 5)
-    mid_runs = {"mid_short": 2, "mid_long": 2} if opts.smoke else {"mid_short": 4, "mid_long": 3}
+    # tiny: model forwards 100 times, whole plans 30 times; mid-size: a forward takes seconds
+    runs, plan_runs, warmup = (3, 2, 1) if opts.smoke else (100, 30, 5)
+    mid = {"mid_short": (2, ()), "mid_long": (2, ())} if opts.smoke else {
+        "mid_short": (4, ()), "mid_long": (4, ("lapla_n1",))}  # (runs, variants left out)
     configs = {}
     with tempfile.TemporaryDirectory(prefix="bench_planner_", dir=opts.workdir) as d:
         tmp = Path(d)
         log("planner latency: tiny default")
         with torch.no_grad():
             configs["tiny"] = time_config(export_planners(tmp / "tiny", opts.params, opts.smoke), runs, warmup,
-                                          with_plan=True, no_cache=True)
-        mid = {} if opts.smoke else MID
-        for name, extra in (("mid_short", {}), ("mid_long", {"image_size": MID_LONG_IMAGE})):
-            if opts.smoke and name == "mid_long":
-                extra = {"image_size": 32}
+                                          plan_runs=plan_runs, no_cache=True)
+        shared = None
+        for name, extra in (("mid_short", {}), ("mid_long", {"image_size": 32 if opts.smoke else MID_LONG_IMAGE})):
             log(f"planner latency: {name}")
-            built = memory_planners(tmp / name, opts.params, {**mid, **extra}, opts.smoke)
+            n_runs, skip = mid[name]
+            built = memory_planners(tmp / name, opts.params, {**({} if opts.smoke else MID), **extra}, opts.smoke,
+                                    shared=shared, skip=skip)
+            shared = built.pop("backbone")
             with torch.no_grad():
-                configs[name] = time_config(built, mid_runs[name], 1, with_plan=False, no_cache=False)
+                configs[name] = time_config(built, n_runs, 1)
             del built
     return {"benchmark": "planner_latency", "smoke": opts.smoke, "threads": torch.get_num_threads(),
             "configs": configs}

@@ -15,8 +15,12 @@ clock by dt = 0.5 s and is done three ways, round-robin after a warm-up:
   serves from a gRPC server in this process instead of a child, to skip its start-up).
 
 The views are the camera rig's PNGs of a synthetic town (as the closed loop sends them). The
-overhead at p50 is p50(grpc_step) - p50(plan); also the drive RPC alone (its round trip minus the
-server's own planner time, per call) and the session logic alone.
+overhead is taken per step: the gRPC step minus the planner call inside it (the server's
+``plan_s``: everything a simulator pays beyond the planner itself; the planner in the server
+process may run slower or faster than in this one on a busy machine, which is not serving
+overhead), its p50; also p50(grpc_step) - p50(plan). Per gRPC call it is split into the six submit
+RPCs, the drive RPC's transport (round trip minus the servicer's own time, ``handler_s``) and the
+servicer + session work around the planner (``handler_s`` minus the planner's ``plan_s``).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_serving.py [--smoke]
 """
@@ -68,15 +72,16 @@ def run(opts: Options) -> dict:
                 local = DriveSession("bench-local", planner, cams)
                 result = steps(planner, local, client, layout, views, runs, warmup)
                 client.close_session("bench")
-    p = result["ms"]
+    p, pc = result["ms"], result["per_call_ms"]
     result.update({
         "benchmark": "serving", "smoke": opts.smoke, "planner": name, "threads": threads,
         "images_per_step": len(views), "image_bytes": [len(v) for v in views], "server_start_s": start_s,
         "server": "in-process (smoke)" if opts.smoke else "lapla serve child process",
         "overhead_ms": {
             "grpc_step_minus_plan_p50": p["grpc_step"]["p50"] - p["plan"]["p50"],
-            "session_step_minus_plan_p50": p["session_step"]["p50"] - p["plan"]["p50"],
-            "drive_rpc_minus_server_plan_p50": result["per_call_ms"]["drive_rpc_minus_server_plan"]["p50"],
+            "grpc_step_minus_server_plan_p50": pc["grpc_step_minus_server_plan"]["p50"],
+            "session_step_minus_plan_p50": pc["session_step_minus_plan"]["p50"],
+            "drive_rpc_minus_server_plan_p50": pc["drive_rpc_minus_server_plan"]["p50"],
         }})
     return result
 
@@ -107,7 +112,9 @@ def steps(planner, local, client, layout, views, runs: int, warmup: int) -> dict
     hist[:, 0] = np.arange(-layout.history_steps, 1) * SPEED * layout.dt
     obs = {"images": views * (layout.history_frames + 1), "ego_history": hist, "command": "straight", "speed": SPEED}
     times = {"plan": [], "session_step": [], "grpc_step": []}
-    per_call = {"drive_rpc": [], "server_plan": [], "drive_rpc_minus_server_plan": [], "session_plan": []}
+    per_call = {"drive_rpc": [], "server_plan": [], "drive_rpc_minus_server_plan": [], "servicer_minus_plan": [],
+                "transport": [], "submits": [], "session_plan": [], "grpc_step_minus_server_plan": [],
+                "session_step_minus_plan": []}
     for i in range(warmup + runs):
         t = T0_US + i * DT_US
         pose = [(t, SPEED * (t - T0_US) / 1e6, 0.0, 0.0, 0.0)]
@@ -130,6 +137,7 @@ def steps(planner, local, client, layout, views, runs: int, warmup: int) -> dict
         client.submit_images("bench", dict(zip(cams, views)), frame_start_us=t - 5_000, frame_end_us=t)
         client.submit_egomotion("bench", pose, linear_velocity=(SPEED, 0.0, 0.0))
         client.submit_route("bench", ROUTE, t)
+        submitted = time.perf_counter() - start
         r = client.drive("bench", time_now_us=t, time_query_us=t)
         elapsed["grpc_step"] = time.perf_counter() - start
 
@@ -142,6 +150,12 @@ def steps(planner, local, client, layout, views, runs: int, warmup: int) -> dict
             per_call["drive_rpc"].append(r.latency_s * 1e3)
             per_call["server_plan"].append(r.plan_s * 1e3)
             per_call["drive_rpc_minus_server_plan"].append((r.latency_s - r.plan_s) * 1e3)
+            handler = float(r.debug.get("handler_s", r.plan_s))  # the servicer's own time, planner included
+            per_call["servicer_minus_plan"].append((handler - r.plan_s) * 1e3)
+            per_call["transport"].append((r.latency_s - handler) * 1e3)
+            per_call["submits"].append(submitted * 1e3)
+            per_call["grpc_step_minus_server_plan"].append((elapsed["grpc_step"] - r.plan_s) * 1e3)
+            per_call["session_step_minus_plan"].append((elapsed["session_step"] - session_plan) * 1e3)
             per_call["session_plan"].append(session_plan * 1e3)
     return {"runs": runs, "warmup": warmup, "ms": {k: stats(v) for k, v in times.items()},
             "per_call_ms": {k: stats(v) for k, v in per_call.items()}}

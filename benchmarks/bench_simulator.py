@@ -6,8 +6,8 @@ closed-loop wall time (item 6; the rig on a synthetic town is bench_camera_rig.p
   time, the median over chunks (each step is a simulator step: 0.1 s of simulated time).
 * Per step on that map, the four views of the rig at the layout's size: traffic boxes read,
   ``render``, ``colorize`` and PNG (what the closed loop sends to the planner at a replanning step).
-* Closed loop: the wall time of the recorded ``eval_closed`` stage (its scenario count and MLflow
-  run: ``make bench`` does not run 60 scenarios).
+* Closed loop: the wall time of the recorded ``eval_closed`` runs, per row summed over its shards'
+  ``timing.json`` (``make bench`` does not drive the 60 scenarios itself: ``dvc repro`` does).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_simulator.py [--smoke]
 """
@@ -81,44 +81,50 @@ def metadrive(opts: Options) -> dict:
             "vehicles_in_range_p50": float(np.median(vehicles)) if vehicles else 0.0}
 
 
-def closed_loop(repo: Path) -> dict:
-    """The recorded eval_closed stage(s): wall time of the MLflow run, scenarios scored."""
-    from bench_pipeline import recorded
+def closed_loop(repo: Path, params_file: str) -> dict:
+    """The recorded closed-loop runs: per row (a planner, or the IDM expert), the shards'
+    ``timing.json`` of the ``eval_closed`` matrix: scenarios driven, the wall time summed over the
+    shards (they run one after the other under ``dvc repro``), and where it went (simulator
+    physics, rendering, planner calls over gRPC, the planner itself), with the latest shard's date."""
+    import datetime as dt
 
-    rec = recorded(repo)["stages"]
-    stages = {k: v for k, v in rec.items() if k.startswith("eval_closed")}
-    if not stages:
-        return {"recorded": False, "reason": "the project has no eval_closed stage yet"}
-    out = {}
-    for name, row in stages.items():
-        row = dict(row)
-        metrics = repo / "reports" / name.replace("@", "/") / "metrics.json"
-        if metrics.is_file():
-            m = json.loads(metrics.read_text())
-            row["scenarios"] = _find(m, ("scenarios", "num_scenarios", "n_scenarios"))
-            row["metrics_wall_s"] = _find(m, ("wall_s", "wall_seconds", "seconds"))
-        out[name] = row
-    return {"recorded": any(r.get("recorded") for r in out.values()), "stages": out}
+    from lapla.config import read_params
 
-
-def _find(d, keys):
-    """The first value under one of ``keys`` in a nested dict (a count when it is a list)."""
-    if isinstance(d, dict):
-        for k in keys:
-            if k in d:
-                v = d[k]
-                return len(v) if isinstance(v, (list, dict)) else v
-        for v in d.values():
-            found = _find(v, keys)
-            if found is not None:
-                return found
-    return None
+    section = read_params(params_file).get("eval_closed")
+    if not section:
+        return {"recorded": False, "reason": "params.yaml has no eval_closed section"}
+    root = repo / section.get("output", "reports/eval_closed") / "shards"
+    files = sorted(root.glob("*/timing.json")) if root.is_dir() else []
+    if not files:
+        return {"recorded": False, "reason": f"no eval_closed shard has run yet (no {root.relative_to(repo)}/*/timing.json)"}
+    rows: dict[str, dict] = {}
+    for path in files:
+        try:
+            t = json.loads(path.read_text())
+        except ValueError:
+            continue
+        r = rows.setdefault(t["row"], {"shards": 0, "scenarios": 0, "wall_s": 0.0, "sim_s": 0.0, "render_s": 0.0,
+                                       "replan_s": 0.0, "plan_s": 0.0, "server_start_s": 0.0, "drives": 0, "ended": ""})
+        r["shards"] += 1
+        r["scenarios"] += len(t.get("scenarios", []))
+        for key in ("wall_s", "sim_s", "render_s", "server_start_s"):
+            r[key] += float(t.get(key) or 0.0)
+        r["replan_s"] += float(sum(t.get("replan_s", [])))
+        r["plan_s"] += float(sum(t.get("plan_s", [])))
+        r["drives"] += len(t.get("drive_s", []))
+        ended = dt.datetime.fromtimestamp(path.stat().st_mtime, dt.timezone.utc).isoformat(timespec="seconds")
+        r["ended"] = max(r["ended"], ended)
+    expected = int(section.get("shards", 1))
+    for r in rows.values():
+        r["complete"] = r["shards"] == expected
+        r["other_s"] = r["wall_s"] - r["sim_s"] - r["render_s"] - r["replan_s"] - r["server_start_s"]
+    return {"recorded": True, "shards_expected": expected, "rows": rows}
 
 
 def run(opts: Options) -> dict:
     log("simulator: MetaDrive")
     return {"benchmark": "simulator", "smoke": opts.smoke, "metadrive": metadrive(opts),
-            "closed_loop": closed_loop(Path(opts.repo))}
+            "closed_loop": closed_loop(Path(opts.repo), opts.params)}
 
 
 if __name__ == "__main__":

@@ -30,6 +30,10 @@ def _s(v) -> str:
     return f"{v / 60:.1f} min" if v >= 120 else f"{v:.1f} s"
 
 
+def _p50(d: dict, key: str) -> str:
+    return f"{d[key]['p50']:.2f}" if key in d and d[key].get("p50") is not None else "–"
+
+
 def _met(ok) -> str:
     return "–" if ok is None else ("yes" if ok else "**no**")
 
@@ -63,10 +67,12 @@ def goals(results: dict) -> list[dict]:
                      "met": None if r is None else r <= 1.05, "source": "live"})
     srv = results.get("serving")
     if srv and "overhead_ms" in srv:
-        v = srv["overhead_ms"]["grpc_step_minus_plan_p50"]
-        rows.append({"key": "serving", "item": 3, "what": f"gRPC step ({srv['images_per_step']} images + egomotion + route + drive) "
-                                        "− in-process `plan`, p50", "value": _ms(v), "goal": "≤ 2 ms",
-                     "met": v <= 2.0, "source": "live"})
+        o = srv["overhead_ms"]
+        v = o.get("grpc_step_minus_server_plan_p50", o["grpc_step_minus_plan_p50"])
+        rows.append({"key": "serving", "item": 3, "what": f"gRPC step ({srv['images_per_step']} images + egomotion + route "
+                                                          "+ drive) − its planner call, p50 per step (p50 step − p50 "
+                                                          f"in-process `plan`: {_ms(o['grpc_step_minus_plan_p50'])})",
+                     "value": _ms(v), "goal": "≤ 2 ms", "met": v <= 2.0, "source": "live"})
     tr = results.get("training")
     if tr and "samples_per_s" in tr:
         v = tr["loader_over_step"]
@@ -102,16 +108,17 @@ def goals(results: dict) -> list[dict]:
                      "value": f"{sim['metadrive']['steps_per_s']['p50']:.0f}", "goal": "–", "met": None,
                      "source": "live"})
         cl = sim.get("closed_loop") or {}
-        for name, row in (cl.get("stages") or {}).items():
-            if row.get("recorded"):
-                n = row.get("scenarios")
-                rows.append({"key": f"closed_loop_{name}", "item": 6, "what": f"closed loop `{name}` wall time ({n if n is not None else '?'} scenarios)",
-                             "value": _s(row["seconds"]), "goal": "≤ 10 min (60)",
-                             "met": row["seconds"] <= 600 if n in (None, 60) else None,
-                             "source": f"recorded {row['end'][:10]} (MLflow)"})
+        for name, r in (cl.get("rows") or {}).items():
+            shards = "" if r["complete"] else f", {r['shards']}/{cl['shards_expected']} shards"
+            rows.append({"key": f"closed_loop_{name}", "item": 6,
+                         "what": f"closed loop, row `{name}`: {r['scenarios']} scenarios{shards}, wall time "
+                                 "(shards summed)", "value": _s(r["wall_s"]), "goal": "≤ 10 min (60 scenarios)",
+                         "met": (r["wall_s"] <= 600) if r["scenarios"] == 60 else None,
+                         "source": f"recorded {r['ended'][:10]} (shard timing.json)"})
         if not cl.get("recorded"):
-            rows.append({"key": "closed_loop", "item": 6, "what": "closed loop, 60 scenarios", "value": f"not recorded: {cl.get('reason', '')}",
-                         "goal": "≤ 10 min", "met": None, "source": "–"})
+            rows.append({"key": "closed_loop", "item": 6, "what": "closed loop, 60 scenarios",
+                         "value": f"not recorded: {cl.get('reason', '')}", "goal": "≤ 10 min", "met": None,
+                         "source": "–"})
     for name, res in results.items():
         if "error" in res:
             rows.append({"key": f"error_{name}", "item": "!", "what": f"{name} failed", "value": res["error"][:120], "goal": "–", "met": None,
@@ -150,7 +157,8 @@ def details(results: dict) -> str:
             def pp(k):
                 return f"{ms[k]['p50']:.1f} / {ms[k]['p99']:.1f}" if k in ms else "–"
 
-            parts.append(f"| {name} | {c['parameters']['text_model'] / 1e6:.2f}M | {c['context_tokens']} | {c['runs']} | "
+            runs = f"{c['runs']}" + (f" ({c['plan_runs']} plans)" if c.get("plan_runs") else "")
+            parts.append(f"| {name} | {c['parameters']['text_model'] / 1e6:.2f}M | {c['context_tokens']} | {runs} | "
                          f"{pp(f'lapla_n{n}/model')} | {pp('lapla_n1/model')} | {pp('ar_tokens/model')} | "
                          f"{_x(c['ratios'].get(f'ar_over_lapla_n{n}_model_p50'))} | "
                          f"{_x(c['ratios'].get(f'n{n}_over_n1_model_p50'))} | {c['ar_split_ms']['prefill_p50']:.1f} | "
@@ -169,12 +177,12 @@ def details(results: dict) -> str:
     if srv and "ms" in srv:
         ms, pc = srv["ms"], srv["per_call_ms"]
         parts += [f"### 3. Serving ({srv['planner']}, {srv['server']}, {srv['runs']} steps, ms p50 / p99)", "",
-                  "| in-process `plan` | `DriveSession` step | gRPC step | drive RPC | server planner | drive RPC − server planner |",
-                  "|---|---|---|---|---|---|",
+                  "| in-process `plan` | `DriveSession` step | gRPC step | 6 submit RPCs | drive RPC | server planner | "
+                  "drive transport | servicer + session |", "|---|---|---|---|---|---|---|---|",
                   f"| {ms['plan']['p50']:.1f} / {ms['plan']['p99']:.1f} | {ms['session_step']['p50']:.1f} / "
                   f"{ms['session_step']['p99']:.1f} | {ms['grpc_step']['p50']:.1f} / {ms['grpc_step']['p99']:.1f} | "
-                  f"{pc['drive_rpc']['p50']:.1f} | {pc['server_plan']['p50']:.1f} | "
-                  f"{pc['drive_rpc_minus_server_plan']['p50']:.2f} |", ""]
+                  f"{_p50(pc, 'submits')} | {_p50(pc, 'drive_rpc')} | {_p50(pc, 'server_plan')} | "
+                  f"{_p50(pc, 'transport')} | {_p50(pc, 'servicer_minus_plan')} |", ""]
     tr = results.get("training")
     if tr and "samples_per_s" in tr:
         r = tr["samples_per_s"]
@@ -222,6 +230,12 @@ def details(results: dict) -> str:
                          f"time), reset {md['reset_s']:.2f} s; rig on its map {md['rig_on_map_ms']['render']['p50']:.2f} ms "
                          f"render, {md['rig_on_map_ms']['render_colorize_png']['p50']:.2f} ms with colorize + PNG "
                          f"({md['vehicles_in_range_p50']:.0f} vehicles in range).")
+        cl = (sim or {}).get("closed_loop") or {}
+        for name, r in (cl.get("rows") or {}).items():
+            parts.append(f"- Closed loop `{name}` ({r['scenarios']} scenarios, {r['shards']} shards, ended {r['ended']}): "
+                         f"{_s(r['wall_s'])} = physics {_s(r['sim_s'])} + rendering {_s(r['render_s'])} + replanning "
+                         f"RPCs {_s(r['replan_s'])} (planner {_s(r['plan_s'])}, {r['drives']} drives) + server start "
+                         f"{_s(r['server_start_s'])} + the rest {_s(r['other_s'])}.")
         parts.append("")
     return "\n".join(parts)
 

@@ -58,8 +58,9 @@ def test_smoke_run_writes_every_report(smoke):
     for k in ("plan", "session_step", "grpc_step"):
         _stat(srv["ms"][k])
     assert srv["images_per_step"] == 4 and srv["runs"] == srv["ms"]["grpc_step"]["n"]
-    assert set(srv["overhead_ms"]) == {"grpc_step_minus_plan_p50", "session_step_minus_plan_p50",
-                                       "drive_rpc_minus_server_plan_p50"}
+    assert set(srv["overhead_ms"]) == {"grpc_step_minus_plan_p50", "grpc_step_minus_server_plan_p50",
+                                       "session_step_minus_plan_p50", "drive_rpc_minus_server_plan_p50"}
+    assert srv["overhead_ms"]["grpc_step_minus_server_plan_p50"] > 0  # six submits and a drive cost something
 
     tr = json.loads((out / "training.json").read_text())
     assert set(tr["samples_per_s"]) == {"loader", "step", "fit", "encode_frames"}
@@ -89,7 +90,8 @@ def _results(ratio_tiny: float, bon: float, overhead: float, loader_over_step: f
                 "ratios": {"ar_over_lapla_n20_model_p50": r, "n20_over_n1_model_p50": bon}}
 
     return {"planner_latency": {"configs": {"tiny": cfg(ratio_tiny), "mid_short": cfg(1.2)}},
-            "serving": {"images_per_step": 4, "overhead_ms": {"grpc_step_minus_plan_p50": overhead}},
+            "serving": {"images_per_step": 4, "overhead_ms": {"grpc_step_minus_plan_p50": overhead + 5.0,
+                                                              "grpc_step_minus_server_plan_p50": overhead}},
             "training": {"loader_over_step": loader_over_step, "samples_per_s": {"loader": 500.0, "step": 50.0}},
             "pipeline": {"smoke": False, "noop": {"measured": True, "s": {"p50": noop_s}},
                          "recorded": {"summary": {"recorded": 0}}, "cold": None}}
