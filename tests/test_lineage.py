@@ -1,9 +1,10 @@
 """Lineage: one parent run per pipeline execution with a child per stage that ran, the DVC md5 of
-every dep and out and a params hash on each child (equal to dvc.lock), datasets whose digest is
-the DVC md5, and `dvc exp show` listing the runs.
+every dep and out and a params hash on each child (equal to dvc.lock), and datasets whose digest
+is the DVC md5.
 
 A two-stage toy project (stages written here, each a real `lapla.tracking.stage_run` user) runs
-under real `dvc repro` / `dvc exp run` in a throwaway git + DVC repo; the tests run in file order."""
+under real `dvc repro` in a throwaway git + DVC repo; the tests run in file order. (The real
+dvc.yaml under `dvc exp run`, no-op repros and `dvc exp show`: tests/test_pipeline_dvc.py.)"""
 
 from __future__ import annotations
 
@@ -174,12 +175,6 @@ def test_datasets_carry_the_dvc_md5(repo):
     assert set(source) == {"path", "md5", "rev"} and source["rev"] == kids["use"].data.tags["mlflow.source.git.commit"]
 
 
-def test_noop_repro_logs_nothing(repo):
-    before = len(all_runs(repo))
-    dvc(repo, "repro")
-    assert len(all_runs(repo)) == before
-
-
 def test_cached_stage_is_recorded_on_the_new_parent(repo):
     before = {r.info.run_id for r in all_runs(repo)}
     write_params(repo["root"], label="b")
@@ -192,28 +187,6 @@ def test_cached_stage_is_recorded_on_the_new_parent(repo):
     assert set(kids) == {"use"}
     assert kids["use"].data.tags["lapla.git_dirty"] == "true"  # params.yaml changed since the commit
     assert lineage.lock_mismatches(kids["use"].data.tags, lineage.read_lock(repo["root"])["use"]) == []
-
-
-def test_exp_run_parent_named_after_the_experiment(repo):
-    git_commit_all(repo["root"], "label b")
-    before = {r.info.run_id for r in all_runs(repo)}
-    dvc(repo, "exp", "run", "--temp", "-S", "toy.label=c")
-    new = [r for r in all_runs(repo) if r.info.run_id not in before]
-    [parent] = [r for r in new if pipeline.KEY_TAG in r.data.tags]
-    kids = children(repo, parent.info.run_id)
-    assert set(kids) == {"use"}
-    name = kids["use"].data.tags["dvc.dvc_exp_name"]
-    assert parent.info.run_name == name and parent.data.tags["dvc.dvc_exp_name"] == name
-    assert parent.data.tags["dvc.dvc_exp_baseline_rev"] == kids["use"].data.tags["dvc.dvc_exp_baseline_rev"]
-    assert parent.data.tags["lapla.pipeline_command"].startswith("dvc exp run")
-    assert not list((repo["root"] / ".dvc").rglob("mlflow.db"))  # logged to the project's store
-    # `dvc exp show` lists the MLflow run (and its parent) of each experiment
-    shown = json.loads(subprocess.run(["dvc", "exp", "show", "--json"], cwd=repo["root"], env=repo["env"],
-                                      capture_output=True, text=True, check=True).stdout)
-    exps = [e for row in shown for e in (row.get("experiments") or [])]
-    records = {r["name"]: r["revs"][0]["data"]["metrics"]["reports/use/mlflow_run.json"]["data"] for r in exps}
-    assert records[name]["run_id"] == kids["use"].info.run_id
-    assert records[name]["parent_run_id"] == parent.info.run_id
 
 
 # ------------------------------------------------------------------ units

@@ -128,7 +128,7 @@ def test_first_repro_parent_and_lineage_match_dvc_lock(repo):
 
 def test_second_repro_is_a_noop(repo):
     root = repo["root"]
-    before = runs(root)
+    before, pipelines = runs(root), parent_runs(root)
     start = time.monotonic()
     proc = dvc(repo, "repro", STAGE)
     elapsed = time.monotonic() - start
@@ -136,7 +136,7 @@ def test_second_repro_is_a_noop(repo):
     assert "Stage 'extract' didn't change" in text or "Data and pipelines are up to date" in text, text
     assert "Running stage 'extract'" not in text
     assert elapsed < 20
-    assert runs(root) == before  # nothing was logged
+    assert runs(root) == before and parent_runs(root) == pipelines  # nothing was logged, no pipeline run
     assert not status_changed(repo)
 
 
@@ -179,6 +179,11 @@ def test_exp_run_temp_logs_to_project_store(repo):
     with sqlite3.connect(root / "mlflow.db") as db:  # its pipeline run is named after the experiment
         parent_name = db.execute("SELECT name FROM runs WHERE run_uuid = ?", (tags["mlflow.parentRunId"],)).fetchone()[0]
     assert parent_name == tags["dvc.dvc_exp_name"]
+    # `dvc exp show` lists the MLflow run (and its pipeline run) of each experiment
+    shown = json.loads(dvc(repo, "exp", "show", "--json").stdout)
+    exps = {e["name"]: e["revs"][0]["data"]["metrics"] for row in shown for e in (row.get("experiments") or [])}
+    record = exps[tags["dvc.dvc_exp_name"]]["reports/extract/mlflow_run.json"]["data"]
+    assert record["run_id"] == new[0] and record["parent_run_id"] == tags["mlflow.parentRunId"]
     # the workspace keeps its own params and results
     assert (root / "params.yaml").read_text() == params_before
     assert not status_changed(repo)

@@ -33,6 +33,7 @@ from lapla.tracking.registry import RegistrationError, read_eval_closed, read_ev
 from lapla.vla.planner import artifact_digest
 
 NAME = "lapla-planner"
+pytestmark = pytest.mark.slow  # a real `dvc repro` of register + promote, a fresh-process model load
 
 
 def open_row(l2_3s: float) -> dict:

@@ -95,6 +95,7 @@ def test_stage_run_local_store(project):
 
     root, base, params = project
     commit = git_commit_all(root)
+    fresh_store(root)  # an empty store where the run must land (creating the tables takes seconds)
     with stage_run("extract", base, params) as run:
         mlflow.log_metric("m", 1.5)
         mlflow.log_text("hello", "note.txt")
@@ -112,7 +113,7 @@ def test_stage_run_local_store(project):
     assert p["extract.cameras.0.name"] == "CAM_FRONT" and p["extract.cameras.3.yaw_deg"] == "180.0"
     assert p["base.seed"] == "0" and p["extract.nuscenes.dataroot"] == "None"
     assert len(p) == len(flatten(params))
-    assert got.data.metrics == {"m": 1.5}
+    assert {k: v for k, v in got.data.metrics.items() if not k.startswith("system/")} == {"m": 1.5}
     tags = got.data.tags
     assert tags["lapla.stage"] == "extract" and got.info.run_name == "extract"
     assert tags["mlflow.source.git.commit"] == commit and tags["lapla.git_dirty"] == "false"
@@ -318,7 +319,7 @@ def test_team_mode_postgres_server(project, team_server, monkeypatch):
 
     rest = MlflowClient(tracking_uri=url)  # what a teammate's client sees
     got = rest.get_run(record["run_id"])
-    assert got.info.status == "FINISHED" and got.data.metrics == {"frames": 14.0}
+    assert got.info.status == "FINISHED" and got.data.metrics["frames"] == 14.0
     assert got.data.params["extract.metadrive.train_maps"] == "1"
     assert got.data.params["extract.cameras.1.name"] == "CAM_FRONT_LEFT"
     assert got.data.tags["lapla.stage"] == "extract"
@@ -437,3 +438,42 @@ def test_stage_runs_nest_under_one_parent(shared, monkeypatch):
     assert runs[0].data.tags["lapla.lineage"].startswith("none")  # no DVC project here
     record = json.loads((root / "reports" / "prior" / "mlflow_run.json").read_text())
     assert record["parent_run_id"] == parent.info.run_id
+
+
+def test_buffered_logger_resends_what_the_async_queue_gave_up_on(monkeypatch):
+    """The re-send path of lapla.tracking.logger, with a fake transport: a batch whose asynchronous
+    send failed is re-sent until the server takes it; one the server refuses is dropped at once."""
+    from concurrent.futures import Future
+
+    from mlflow.entities import Metric
+    from mlflow.exceptions import MlflowException
+    from mlflow.protos.databricks_pb2 import INVALID_PARAMETER_VALUE, TEMPORARILY_UNAVAILABLE
+    from mlflow.utils.async_logging.run_operations import RunOperations
+
+    from lapla.tracking.logger import BufferingClient
+
+    sent, answers = [], []
+
+    def fake_log_batch(self, run_id, metrics=(), params=(), tags=(), synchronous=None):
+        if synchronous is False:  # the async queue: this send failed (connection refused)
+            future = Future()
+            future.set_exception(ConnectionError("refused"))
+            return RunOperations([future])
+        answer = answers.pop(0)
+        if answer is not None:
+            raise answer
+        sent.append((run_id, [m.step for m in metrics]))
+
+    monkeypatch.setattr(MlflowClient, "log_batch", fake_log_batch)
+    monkeypatch.setattr(time, "sleep", lambda s: None)
+    client = BufferingClient("http://127.0.0.1:1")
+    client.log_batch("r1", metrics=[Metric("m", 1.0, 0, 1)], synchronous=False)
+    client.log_batch("r1", metrics=[Metric("m", 2.0, 0, 2)], synchronous=False)
+    answers[:] = [ConnectionError("still down"), MlflowException("bad gateway", error_code=TEMPORARILY_UNAVAILABLE),
+                  None, MlflowException("changing param values is not allowed", error_code=INVALID_PARAMETER_VALUE)]
+    assert client.drain(timeout=60) == 2
+    assert sent == [("r1", [1])] and answers == []  # step 2 was refused by the server: dropped, not retried
+    client.log_batch("r1", metrics=[Metric("m", 3.0, 0, 3)], synchronous=False)
+    answers[:] = [ConnectionError("down")] * 3
+    with pytest.raises(MlflowException, match="could not be sent to http://127.0.0.1:1 within 0 s"):
+        client.drain(timeout=0)

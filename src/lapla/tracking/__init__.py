@@ -191,8 +191,11 @@ def stage_run(stage: str, base, params: Mapping, record_dir: str | Path | None =
                 client.log_inputs(run.info.run_id, datasets=lin.dataset_inputs(lineage.deps, "dvc.dep", rev))
             try:
                 yield run
-            finally:
-                logger.drain()  # every training-loop batch lands before the run ends
+            except BaseException:
+                with contextlib.suppress(Exception):  # keep what can be kept, but never hide the stage's error
+                    logger.drain()
+                raise
+            logger.drain()  # every training-loop batch lands before the run ends
         out = Path(record_dir or Path(base.reports_dir) / stage) / "mlflow_run.json"
         with atomic_file(out) as f:
             # the URI as configured (relative for the local store), not this machine's absolute path

@@ -25,6 +25,9 @@ from mlflow.tracking import MlflowClient
 
 _log = logging.getLogger(__name__)
 _OPEN: list[BufferingClient] = []  # the clients of this stage's loggers, drained when the stage ends
+# error codes of a server that answered and refused the data (re-sending cannot help)
+REJECTED = {"INVALID_PARAMETER_VALUE", "BAD_REQUEST", "RESOURCE_DOES_NOT_EXIST", "RESOURCE_ALREADY_EXISTS",
+            "PERMISSION_DENIED", "UNAUTHENTICATED", "INVALID_STATE"}
 
 
 class BufferingClient(MlflowClient):
@@ -71,7 +74,10 @@ class BufferingClient(MlflowClient):
                 try:
                     super().log_batch(run_id, metrics=metrics, params=params, tags=tags, synchronous=True)
                     break
-                except Exception as e:  # noqa: BLE001
+                except Exception as e:  # noqa: BLE001 - connection errors, 5xx, ...
+                    if isinstance(e, MlflowException) and e.error_code in REJECTED:  # refused, not an outage
+                        _log.warning("the tracking server rejected a logged batch: %s", e.message)
+                        break
                     if time.monotonic() > deadline:
                         raise MlflowException(f"{len(failed)} metric batches could not be sent to "
                                               f"{self.tracking_uri} within {timeout:.0f} s: {e}") from None
