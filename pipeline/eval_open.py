@@ -8,6 +8,7 @@ bev/*.png, mlflow_run.json}.
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -29,10 +30,13 @@ def main() -> int:
         metrics = {"samples": result["samples"], "source": result["source"], "planner": result["planner"],
                    "by_command": result["by_command"], "rows": {}}
         own = f"LaPla {result['planner']['variant']} (N=1 plan)" if result["planner"] else None
+        planner_row = f"LaPla {result['planner']['variant']} (N=1 plan)" if result["planner"] else None
         for label, r in result["rows"]:
             metrics["rows"][label] = r
-            key = label.lower().replace(" ", "_").replace("(", "").replace(")", "").replace("=", "")
+            key = re.sub(r"[^a-z0-9]+", "_", label.lower()).strip("_")  # "lapla_m3_n_1_plan_cameras_blanked"
             mlflow.log_metrics(open_loop.flatten_metrics(r, prefix=f"open_loop/{key}"))
+            if label == planner_row:  # the planner's own figures under stable names: open_loop/uniad/l2_3s
+                mlflow.log_metrics(open_loop.flatten_metrics(r, prefix="open_loop"))
             if label == own:  # the planner's own plan also under stable names (open_loop/uniad/l2_3s): runs of
                 # any variant line up in MLflow's compare view
                 flat = open_loop.flatten_metrics(r, prefix="open_loop")

@@ -59,3 +59,37 @@ def test_blanking_changes_the_plan(scored):
     """The tiny model reads its cameras at all: blanking them moves the plan."""
     _, _, result = scored
     assert result["planner"]["cameras_blanked_plan_change_m"] > 1e-4
+
+
+def test_stage_script_logs_every_row_to_mlflow(scored):
+    """pipeline/eval_open.py end to end in a throwaway project: metrics.json, table, figures, and
+    every row's metrics accepted by MLflow (names are sanitised), the planner's under stable names."""
+    import sqlite3
+    import subprocess
+    import sys
+
+    from conftest import REPO, repo_params, venv_env, write_params
+
+    tmp, planner, _ = scored
+    project = tmp / "project"
+    project.mkdir()
+    params = repo_params()
+    params["extract"]["output"] = str(tmp / "data")
+    params["eval_open"].update({"planner": str(planner), "ego_mlp": {"hidden": 16, "steps": 5, "lr": 0.01},
+                                "plot_frames": 2})
+    write_params(project, params)
+    env = venv_env(OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true")
+    for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "DVC_EXP_NAME", "LAPLA_PIPELINE_RUN_ID"):
+        env.pop(var, None)
+    proc = subprocess.run([sys.executable, str(REPO / "pipeline" / "eval_open.py")], cwd=project, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    metrics = json.loads((project / "reports" / "eval_open" / "metrics.json").read_text())
+    assert "LaPla M3 (N=1 plan, cameras blanked)" in metrics["rows"]
+    assert (project / "reports" / "eval_open" / "table.md").is_file()
+    run_id = json.loads((project / "reports" / "eval_open" / "mlflow_run.json").read_text())["run_id"]
+    with sqlite3.connect(project / "mlflow.db") as db:
+        keys = {k for (k,) in db.execute("SELECT DISTINCT key FROM metrics WHERE run_uuid = ?", (run_id,))}
+    assert "open_loop/uniad/l2_3s" in keys and "open_loop/stp3/collision_avg" in keys
+    assert any(k.startswith("open_loop/lapla_m3_n_1_plan_cameras_blanked/uniad/") for k in keys)
+    assert any(k.startswith("open_loop/constant_velocity/uniad/") for k in keys)
