@@ -205,7 +205,7 @@ def test_pipeline_key(monkeypatch):
     monkeypatch.setenv("DVC_STAGE", "extract")
     assert pipeline.pipeline_key() is None  # DVC_STAGE alone: no dvc process above this one
     monkeypatch.setenv(pipeline.KEY_ENV, "ci-build-42")
-    assert pipeline.pipeline_key() == ("ci-build-42", "")
+    assert pipeline.pipeline_key() == ("ci-build-42", "LAPLA_PIPELINE_KEY=ci-build-42")
 
 
 def test_params_hash_and_mismatches():

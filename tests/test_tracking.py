@@ -275,25 +275,42 @@ def team_server(postgres_db, tmp_path_factory):
 
 @pytest.mark.slow
 def test_team_mode_postgres_server(project, team_server, monkeypatch):
-    """A tiny pipeline (a parent run, three stages) through the team server: runs, params, the
-    lapla-prior and lapla-planner registrations and the gated champion, read back over REST."""
+    """A tiny pipeline (a parent run, three stages) through the team server: runs, params, DVC
+    lineage and datasets, the lapla-prior and lapla-planner registrations and the gated champion,
+    read back over REST."""
     import mlflow
+    import yaml
     from test_vla_common import write_prior
 
     from lapla.config import validate_section
-    from lapla.tracking import promote
+    from lapla.tracking import lineage, promote
     from lapla.tracking.registry import register_artifact
 
     root, base, params = project
     url = team_server.url
+    # a DVC project whose `extract` stage reads data_in/ and writes out/ (run here in process)
+    (root / "data_in").mkdir()
+    (root / "data_in" / "raw.txt").write_text("raw\n")
+    (root / "dvc.yaml").write_text(yaml.safe_dump({"stages": {"extract": {
+        "cmd": "python stage.py", "deps": ["data_in"], "params": ["base.seed"], "outs": ["out"],
+        "metrics": [{"reports/extract/mlflow_run.json": {"cache": False}}]}}}))
+    (root / "params.yaml").write_text(yaml.safe_dump({"base": base.model_dump()}))
+    subprocess.run(["dvc", "init", "--no-scm", "-q"], cwd=root, env=venv_env(), check=True)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", url)
     monkeypatch.setenv("LAPLA_PIPELINE_KEY", f"team-{uuid.uuid4().hex[:8]}")
     monkeypatch.setenv("DVC_STAGE", "extract")
     with stage_run("extract", base, params) as run:
         mlflow.log_metric("frames", 14)
+        (root / "out").mkdir()
+        (root / "out" / "frames.txt").write_text("14\n")
     record = json.loads((root / "reports" / "extract" / "mlflow_run.json").read_text())
     assert record["tracking_uri"] == url and record["run_id"] == run.info.run_id and record["parent_run_id"]
     assert not (root / "mlflow.db").exists() and not (root / "mlartifacts").exists()
+    seen = MlflowClient(url).get_run(run.info.run_id).data.tags
+    entry = {"deps": [{"path": "data_in", "md5": seen["dvc.deps.data_in"]}],
+             "outs": [{"path": p, "md5": seen[f"dvc.outs.{p}"]} for p in ("out", "reports/extract/mlflow_run.json")],
+             "params": {"params.yaml": {"base.seed": base.seed}}}
+    (root / "dvc.lock").write_text(yaml.safe_dump({"schema": "2.0", "stages": {"extract": entry}}))  # as DVC would
     monkeypatch.setenv("DVC_STAGE", "freeze")
     prior = write_prior(root / "prior_build")
     with stage_run("freeze", base, {"freeze": {"registered_model": "lapla-prior"}}):
@@ -320,6 +337,10 @@ def test_team_mode_postgres_server(project, team_server, monkeypatch):
     rest = MlflowClient(tracking_uri=url)  # what a teammate's client sees
     got = rest.get_run(record["run_id"])
     assert got.info.status == "FINISHED" and got.data.metrics["frames"] == 14.0
+    assert got.data.tags["lapla.lineage.dvc_lock"] == "match"  # checked by the next stage, over REST
+    assert got.data.tags["lapla.params_sha256"] == lineage.params_sha256(entry["params"])
+    assert {(d.dataset.name, d.dataset.digest, d.tags[0].value) for d in got.inputs.dataset_inputs} == {
+        ("data_in", seen["dvc.deps.data_in"], "dvc.dep"), ("out", seen["dvc.outs.out"], "dvc.out")}
     assert got.data.params["extract.metadrive.train_maps"] == "1"
     assert got.data.params["extract.cameras.1.name"] == "CAM_FRONT_LEFT"
     assert got.data.tags["lapla.stage"] == "extract"

@@ -59,7 +59,7 @@ def pipeline_key() -> tuple[str, str] | None:
     """(key, the command that runs the pipeline) of this stage's pipeline execution, or None when
     the stage does not run under DVC (and no ``LAPLA_PIPELINE_KEY`` is set)."""
     if os.environ.get(KEY_ENV):
-        return os.environ[KEY_ENV], os.environ.get("LAPLA_PIPELINE_COMMAND", "")
+        return os.environ[KEY_ENV], f"{KEY_ENV}={os.environ[KEY_ENV]}"
     if not os.environ.get("DVC_STAGE"):
         return None
     proc = dvc_ancestor()
