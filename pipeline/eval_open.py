@@ -29,7 +29,6 @@ def main() -> int:
         result = run_open.run(params, extract.output, base.seed)
         metrics = {"samples": result["samples"], "source": result["source"], "planner": result["planner"],
                    "by_command": result["by_command"], "rows": {}}
-        own = f"LaPla {result['planner']['variant']} (N=1 plan)" if result["planner"] else None
         planner_row = f"LaPla {result['planner']['variant']} (N=1 plan)" if result["planner"] else None
         for label, r in result["rows"]:
             metrics["rows"][label] = r
@@ -37,10 +36,6 @@ def main() -> int:
             mlflow.log_metrics(open_loop.flatten_metrics(r, prefix=f"open_loop/{key}"))
             if label == planner_row:  # the planner's own figures under stable names: open_loop/uniad/l2_3s
                 mlflow.log_metrics(open_loop.flatten_metrics(r, prefix="open_loop"))
-            if label == own:  # the planner's own plan also under stable names (open_loop/uniad/l2_3s): runs of
-                # any variant line up in MLflow's compare view
-                flat = open_loop.flatten_metrics(r, prefix="open_loop")
-                mlflow.log_metrics({k: v for k, v in flat.items() if "/per_step/" not in k})
         with atomic_file(out / "metrics.json") as f:
             json.dump(metrics, f, indent=1, sort_keys=True, default=float)
         with atomic_file(out / "table.md") as f:
