@@ -5,9 +5,10 @@
     python scripts/gpu_smoke.py plan                                    what would run (no device)
 
 ``finetune`` trains the tiny LaPla VLA (the test suite's synthetic frames and tiny frozen prior) for
-a few steps with ``vla.strategy: deepspeed`` on the device, through ``fit_vla`` as the stage does,
-and checks that the DeepSpeed engine ran (ZeRO stage, finite loss, the step count); it reports the
-peak device memory.
+a few steps with ``vla.strategy: deepspeed`` and ``vla.train.precision: bf16-true`` on the device,
+through ``fit_vla`` as the stage does, then runs the stage's evaluation (``camera_check``), and
+checks that the DeepSpeed engine ran (ZeRO stage, bf16, finite losses, the step count); it reports
+the peak device memory.
 
 ``throughput`` times training steps of a mid-size Emu3 language model (the ``mid`` preset: 1.2 B
 parameters, 2,048 tokens a sequence) with LaPla's recipe: frozen bf16 backbone, LoRA on the
@@ -71,14 +72,13 @@ def finetune(out: Path, device: str, steps: int = 6) -> dict:
     from conftest import FrameFactory
     from test_vla_common import vla_params, write_dataset, write_prior
 
-    from lapla.vla.module import fit_vla
+    from lapla.vla.module import camera_check, fit_vla
 
     factory = FrameFactory()
     data = write_dataset(out / "data", factory, n_train=16, n_val=4)
     prior = write_prior(out)
-    precision = "bf16-mixed" if device != "cpu" else "32-true"
     params = vla_params(out, data, strategy="deepspeed", zero_stage=2,
-                        train={"steps": steps, "batch_size": 4, "precision": precision})
+                        train={"steps": steps, "batch_size": 4, "precision": "bf16-true"})
 
     class Probe(L.Callback):
         losses: list[float] = []
@@ -94,14 +94,16 @@ def finetune(out: Path, device: str, steps: int = 6) -> dict:
     result = fit_vla(params, factory.layout, str(prior), 0, callbacks=[Probe()], log=print, accelerator=device)
     seconds = time.perf_counter() - t0
     engine = Probe.engine
+    check = camera_check(result, params, factory.layout)  # the stage's evaluation after training
     report = {"device": device, "device_name": torch.cuda.get_device_name() if device == "cuda" else "cpu",
               "strategy": Probe.strategy,
               "zero_stage": engine.zero_optimization_stage(), "bf16": bool(engine.bfloat16_enabled()),
               "global_step": result["global_step"], "losses": Probe.losses, "seconds": seconds,
               "peak_memory_mb": torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None,
-              "val": {k: v for k, v in result["callback_metrics"].items() if k.startswith("val/")}}
+              "val": {k: v for k, v in result["callback_metrics"].items() if k.startswith("val/")},
+              "camera_check": check, "model_dtype_after": str(next(result["model"].parameters()).dtype)}
     ok = (report["global_step"] == steps and report["zero_stage"] == 2 and len(Probe.losses) == steps
-          and all(math.isfinite(x) for x in Probe.losses))
+          and report["bf16"] and all(math.isfinite(x) for x in [*Probe.losses, *check.values()]))
     report["ok"] = ok
     return report
 

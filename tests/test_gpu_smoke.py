@@ -60,3 +60,27 @@ def test_throughput_runs_on_cpu(smoke, tmp_path):
     n = L * layer + v * h  # + the LM head
     assert r["model_flops_per_token"] == 4 * n + 8 * L * p["seq"] * h
     assert r["parameters_trained"] == 16 * L * (2 * (h + h) + 2 * (h + kv * head_dim))  # LoRA r = 16
+
+
+@pytest.fixture
+def one_process_group(monkeypatch):
+    """DeepSpeed forms a process group in this process: no rendezvous variables or group left behind."""
+    for var in ("MASTER_ADDR", "MASTER_PORT", "RANK", "WORLD_SIZE", "LOCAL_RANK", "NODE_RANK", "LAPLA_LAUNCHER"):
+        monkeypatch.setenv(var, "unset")
+        monkeypatch.delenv(var)
+    monkeypatch.setenv("DS_ACCELERATOR", "cpu")
+    yield
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def test_finetune_deepspeed_bf16_on_cpu(smoke, tmp_path, one_process_group):
+    """The smoke fine-tune's code path on CPU: DeepSpeed ZeRO-2 in bf16-true through fit_vla, then
+    the stage's evaluation on the float32 model."""
+    r = smoke.finetune(tmp_path, "cpu", steps=2)
+    assert r["ok"], r
+    assert r["strategy"] == "DeepSpeedCPUStrategy" and r["zero_stage"] == 2 and r["bf16"]
+    assert r["model_dtype_after"] == "torch.float32"
+    assert {"val/l2_3s", "val_blank/l2_3s", "val_blank/plan_change_m"} <= set(r["camera_check"])

@@ -243,3 +243,12 @@ def test_strategy_for_devices_and_backends(monkeypatch):
     assert isinstance(s, DDPStrategy) and s.process_group_backend == "gloo"
     with pytest.raises(NotImplementedError, match="zero_stage = 3 on 2 processes"):
         strategy_for(validate_section("vla", {"strategy": "deepspeed", "zero_stage": 3}))
+
+
+def test_deepspeed_precision_rule():
+    from lapla.config import ParamsError
+
+    assert validate_section("vla", {"strategy": "deepspeed", "train": {"precision": "bf16-true"}})
+    assert validate_section("vla", {"strategy": "ddp", "train": {"precision": "bf16-mixed"}})
+    with pytest.raises(ParamsError, match=r"vla.train.precision = 'bf16-mixed': DeepSpeed's bf16 mode"):
+        validate_section("vla", {"strategy": "deepspeed", "train": {"precision": "bf16-mixed"}})

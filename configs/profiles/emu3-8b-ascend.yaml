@@ -33,4 +33,4 @@ vla:                               # settings chosen from docs/memory-plan.md (6
     alpha: 32.0
   train:
     batch_size: 1                 # per device; global batch 16 (2 node(s) x 8 x 1)
-    precision: bf16-mixed
+    precision: bf16-true           # DeepSpeed's bf16 mode (fp32 master weights of the trained tensors)

@@ -31,4 +31,4 @@ vla:                               # settings chosen from docs/memory-plan.md (8
     alpha: 32.0
   train:
     batch_size: 2                 # per device; global batch 16 (1 node(s) x 8 x 2)
-    precision: bf16-mixed
+    precision: bf16-true           # DeepSpeed's bf16 mode (fp32 master weights of the trained tensors)

@@ -93,6 +93,14 @@ class Params(Section):
     lora: LoraParams = LoraParams()
     train: TrainParams = TrainParams()
 
+    @model_validator(mode="after")
+    def _check_precision(self):
+        if self.strategy == "deepspeed" and self.train.precision == "bf16-mixed":
+            raise KeyValueError("train.precision", self.train.precision,
+                                "DeepSpeed's bf16 mode casts the whole model to bf16 (fp32 master weights are its "
+                                "own): use bf16-true with vla.strategy = deepspeed")
+        return self
+
     @property
     def num_candidates(self) -> int:
         return 1 if (self.deterministic or self.variant in ("M1", "ar_tokens")) else self.candidates

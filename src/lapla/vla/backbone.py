@@ -149,11 +149,12 @@ def load_backbone(path: str | Path):
 def visual_token_ids(model, pixels: torch.Tensor, chunk: int = 64) -> torch.Tensor:
     """(M, 3, S, S) pixels -> (M, rows * (cols + 1)) backbone-vocabulary ids (codes + EOL per row)."""
     emu = model.model
+    weight = next(emu.vqmodel.parameters())  # on the model's device (a GPU/NPU after a device run)
     out = []
     for s in range(0, len(pixels), chunk):
-        x = pixels[s : s + chunk]
+        x = pixels[s : s + chunk].to(weight.device, weight.dtype)
         sizes = torch.tensor([list(x.shape[-2:])] * len(x))
-        out.append(emu.get_image_tokens(x, sizes).view(len(x), -1))
+        out.append(emu.get_image_tokens(x, sizes).view(len(x), -1).cpu())
     return torch.cat(out).long()
 
 

@@ -119,9 +119,10 @@ class LaPlaModel(nn.Module):
         h = self.text_model(inputs_embeds=emb, attention_mask=mask).last_hidden_state
         qs = self.seq.query_start
         hq = h[:, qs : qs + self.T]
-        out = {"candidates": self.decode(hq.float()), "query_states": hq}
+        hq_heads = hq.to(self.queries.dtype)  # the heads' dtype: float32, or bf16 under DeepSpeed's bf16 mode
+        out = {"candidates": self.decode(hq_heads), "query_states": hq}
         if hasattr(self, "phi_score"):  # on detached states: the selector never steers the plan itself
-            out["scores"] = self.phi_score(hq.float().mean(1).detach())
+            out["scores"] = self.phi_score(hq_heads.mean(1).detach())
         if use_vqa:
             start = self.seq.prefix_length - 1  # the last query predicts the first VQA token
             out["vqa_logits"] = self.emu.lm_head(h[:, start : start + batch["vqa_ids"].shape[1]])

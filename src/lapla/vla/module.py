@@ -190,12 +190,14 @@ def horizon_errors(candidates, future, valid, dt: float, how: str, scores=None) 
 def evaluate(model, loader, dt: float) -> tuple[dict, torch.Tensor]:
     """val/l2_{1,2,3}s of the selected plan over a loader (no VQA suffix)."""
     model.eval()
+    device = next(model.parameters()).device  # where training left it (a GPU/NPU after a device run)
     stats, preds = [], []
     for batch in loader:
+        batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         out = model(batch)
         stats.append(horizon_errors(out["candidates"], batch["future"], batch["future_valid"],
-                                    dt, model.params.select, out.get("scores")))
-        preds.append(select(out["candidates"], model.params.select, out.get("scores")))
+                                    dt, model.params.select, out.get("scores")).cpu())
+        preds.append(select(out["candidates"], model.params.select, out.get("scores")).cpu())
     s = torch.cat(stats).sum(0)
     res = {f"l2_{h:g}s": float(s[0, k] / s[1, k]) for k, h in enumerate(HORIZONS) if s[1, k] > 0}
     res["l2_avg"] = sum(res.values()) / max(1, len(res))
@@ -376,6 +378,8 @@ def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(
     trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume else None)
     train_seconds = time.perf_counter() - t1
     ckpt.save(trainer)
+    if params.train.precision != "32-true":  # evaluation and export after training run in float32
+        model.float()
     return {"model": model, "module": module, "tokenizer": tok, "backbone_dir": bdir, "backbone_spec": bspec,
             "prior_path": prior_path, "prior": prior, "config": config, "config_hash": chash,
             "val_enc": val_enc, "val_rows": val_rows, "datamodule": dm, "counts": counts,
