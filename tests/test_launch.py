@@ -99,26 +99,45 @@ def test_deepspeed_launcher_and_local_rank_stripped():
     assert env == {"LOCAL_RANK": "1", "LOCAL_WORLD_SIZE": "8", "NODE_RANK": "1"}
 
 
-def test_worker_under_deepspeed_style_launch(tmp_path):
-    """The worker as DeepSpeed's launcher starts it (`--local_rank=N` appended, DeepSpeed's rank
-    variables): the script sees its own arguments only, and the rank variables Lightning reads."""
-    (tmp_path / "params.yaml").write_text(yaml.safe_dump(repo_params(), sort_keys=False))
-    script = tmp_path / "show.py"
-    script.write_text("import json, os, sys\nprint(json.dumps({'argv': sys.argv[1:], **{k: os.environ.get(k) for k in "
-                      "('LOCAL_RANK', 'LOCAL_WORLD_SIZE', 'NODE_RANK', 'DS_ACCELERATOR', 'LAPLA_DIST_BACKEND')}}))\n"
-                      "sys.exit(3)\n")
-    env = venv_env(RANK="1", WORLD_SIZE="2", LOCAL_SIZE="2", CROSS_RANK="0", MASTER_ADDR="127.0.0.1",
-                   MASTER_PORT="29511")
-    for k in ("LOCAL_RANK", "LOCAL_WORLD_SIZE", "NODE_RANK", "DS_ACCELERATOR", "LAPLA_LAUNCHER", "LAPLA_DIST_BACKEND"):
-        env.pop(k, None)
-    proc = subprocess.run([sys.executable, "-m", "lapla.launch", "--worker", str(script), "--variant", "M1",
-                           "--local_rank=1"], cwd=tmp_path, env=env, capture_output=True, text=True)
+def test_deepspeed_launcher_runs_the_workers(tmp_path):
+    """base.launcher: deepspeed through DeepSpeed's real launcher (2 CPU processes): it passes
+    `--local_rank=N` (before the worker's own arguments); each rank's script sees its own arguments
+    only, and the rank variables Lightning and lapla.distributed.env read."""
     import json
 
-    assert proc.returncode == 3, proc.stderr  # the script's exit code
-    seen = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert seen == {"argv": ["--variant", "M1"], "LOCAL_RANK": "1", "LOCAL_WORLD_SIZE": "2", "NODE_RANK": "0",
-                    "DS_ACCELERATOR": "cpu", "LAPLA_DIST_BACKEND": "gloo"}
+    params = repo_params()
+    params["base"].update(launcher="deepspeed", launch={"master_port": 29100 + os.getpid() % 500})
+    params["vla"]["devices"] = 2
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    (tmp_path / "show.py").write_text(
+        "import json, os, sys\nopen(f\"seen-{os.environ['RANK']}.json\", 'w').write(json.dumps({'argv': sys.argv[1:], "
+        "**{k: os.environ.get(k) for k in ('RANK', 'LOCAL_RANK', 'WORLD_SIZE', 'LOCAL_WORLD_SIZE', 'NODE_RANK', "
+        "'DS_ACCELERATOR', 'LAPLA_LAUNCHER', 'LAPLA_DIST_BACKEND')}}))\n")
+    env = venv_env(OMP_NUM_THREADS="1")
+    for k in ("RANK", "LOCAL_RANK", "WORLD_SIZE", "LOCAL_WORLD_SIZE", "NODE_RANK", "DS_ACCELERATOR", "LAPLA_LAUNCHER",
+              "MASTER_ADDR", "MASTER_PORT"):
+        env.pop(k, None)
+    proc = subprocess.run([sys.executable, "-m", "lapla.launch", "show.py", "--variant", "M1"], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    seen = [json.loads(p.read_text()) for p in sorted(tmp_path.glob("seen-*.json"))]
+    assert [r["RANK"] for r in seen] == ["0", "1"], proc.stdout[-2000:]
+    for rank, r in enumerate(seen):
+        assert r == {"argv": ["--variant", "M1"], "RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": "2",
+                     "LOCAL_WORLD_SIZE": "2", "NODE_RANK": "0", "DS_ACCELERATOR": "cpu", "LAPLA_LAUNCHER": "deepspeed",
+                     "LAPLA_DIST_BACKEND": "gloo"}
+
+
+def test_worker_accepts_local_rank_first(tmp_path):
+    """DeepSpeed's launcher starts `python -m lapla.launch --local_rank=N --worker SCRIPT ...`."""
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(repo_params(), sort_keys=False))
+    (tmp_path / "s.py").write_text("import os, sys\nprint(os.environ['LOCAL_RANK'], sys.argv[1:])\nsys.exit(3)\n")
+    env = venv_env()
+    for k in ("LOCAL_RANK", "LAPLA_LAUNCHER", "DS_ACCELERATOR"):
+        env.pop(k, None)
+    proc = subprocess.run([sys.executable, "-m", "lapla.launch", "--local_rank=1", "--worker", "s.py", "--x"],
+                          cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert proc.returncode == 3 and proc.stdout.strip() == "1 ['--x']", proc.stderr
 
 
 def test_sbatch_script():

@@ -226,15 +226,18 @@ def worker_env(environ, local_rank: int | None) -> dict[str, str]:
     return env
 
 
-def worker(script: str, args: list[str], params_path: str = "params.yaml") -> int:
+def worker(script: str, args: list[str], params_path: str = "params.yaml", local_rank: int | None = None) -> int:
     args, rank = strip_local_rank(args)
-    os.environ.update(worker_env(os.environ, rank))
+    os.environ.update(worker_env(os.environ, rank if rank is not None else local_rank))
     if "DS_ACCELERATOR" not in os.environ or "LAPLA_LAUNCHER" not in os.environ:
         # a node the outer launcher's environment did not reach (DeepSpeed's multi-node runner)
         base, _ = _read_sections(params_path)
         for k, v in launch_env(base, resolve_device(base.device)).items():
             if k not in VISIBLE.values():  # the launcher set each rank's visibility already
                 os.environ.setdefault(k, v)
+    if os.environ.get("LAPLA_LAUNCHER") not in ("torchrun", "deepspeed", "slurm"):
+        # a launcher started by hand (not through base.launcher): every rank still runs from the start
+        os.environ["LAPLA_LAUNCHER"] = "torchrun" if "TORCHELASTIC_RUN_ID" in os.environ else "deepspeed"
     return run_script(script, args)
 
 
@@ -262,12 +265,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--params", default="params.yaml", help="the params file (default: params.yaml)")
     ap.add_argument("script")
     ap.add_argument("args", nargs=argparse.REMAINDER)
+    # DeepSpeed's launcher puts --local_rank=N first (python -m lapla.launch --local_rank=N --worker ...)
+    argv, local_rank = strip_local_rank(list(sys.argv[1:] if argv is None else argv))
     a = ap.parse_args(argv)
     if not Path(a.script).is_file():
         print(f"launch: {a.script}: no such script", file=sys.stderr)
         return 2
     if a.worker:
-        return worker(a.script, a.args, a.params)
+        return worker(a.script, a.args, a.params, local_rank)
     try:
         return launch(a.script, a.args, a.params, a.dry_run)
     except ValueError as e:
