@@ -120,7 +120,9 @@ def recorded(repo: Path) -> dict:
             client = clients.setdefault(uri, _client(uri, repo))
             run = client.get_run(info["run_id"]).info
         except Exception as e:  # noqa: BLE001 (a store that lost the run, or is unreachable: say which)
-            rows[stage] = {"recorded": False, "reason": f"run {info.get('run_id')} not readable ({type(e).__name__})"}
+            missing = "RESOURCE_DOES_NOT_EXIST" in str(getattr(e, "error_code", "")) or "not found" in str(e).lower()
+            why = "is not in the tracking store (reset since?)" if missing else f"is not readable ({type(e).__name__})"
+            rows[stage] = {"recorded": False, "reason": f"run {info.get('run_id')} {why}"}
             continue
         if run.end_time is None:
             rows[stage] = {"recorded": False, "reason": f"run {run.run_id} has not ended ({run.status})"}

@@ -20,8 +20,10 @@ context for all three), round-robin after a warm-up. Timed: ``model`` (the forwa
 batch: what differs between the planners; tiny: 100 runs), ``plan`` (tiny only, 30 runs: the
 whole ``Planner.plan``, image tokenization included), ``batch`` (image tokenization + history,
 shared), and
-``ar_prefill`` (ar_tokens' context pass alone), which splits the AR time into the prefill and the
-T-1 decoding steps; the tiny configuration also times ar_tokens without the KV cache (T full
+``ar_tokens/context`` (building the [V, A, N] embeddings: the frozen prior's history latents
+included) and ``ar_tokens/prefill`` (the backbone's pass over them), which split the AR time into
+context, prefill and the T-1 decoding steps; ``<lapla>/heads`` (the LaPla heads alone on the same
+query states: what Best-of-N adds is the difference between N and 1); the tiny configuration also times ar_tokens without the KV cache (T full
 passes: the ceiling of the ratio).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_planner_latency.py [--smoke]
@@ -217,6 +219,16 @@ def time_config(built: dict, runs: int, warmup: int, plan_runs: int = 0, no_cach
     ar = planners["ar_tokens"].model
     emb, mask, _ = ar.context(ref)
     fns = {f"{k}/model": (lambda p=p, b=batches[k]: p.model(b)) for k, p in planners.items()}
+    lap_models = {k: p.model for k, p in planners.items() if k != "ar_tokens"}
+    if lap_models:  # the heads alone (phi_fut, perturbations, prior decoder, selector) on the same query states
+        m = next(iter(lap_models.values()))
+        emb0, mask0 = m.prefix_embeddings(ref)
+        hq = m.text_model(inputs_embeds=emb0, attention_mask=mask0).last_hidden_state[
+            :, m.seq.query_start : m.seq.query_start + m.T].float()
+        for k, lm in lap_models.items():
+            fns[f"{k}/heads"] = (lambda lm=lm: (lm.decode(hq), lm.phi_score(hq.mean(1)) if hasattr(lm, "phi_score")
+                                                else None))
+    fns["ar_tokens/context"] = lambda: ar.context(ref)
     fns["ar_tokens/prefill"] = lambda: ar.text_model(inputs_embeds=emb, attention_mask=mask, use_cache=True)
     if no_cache:
         fns["ar_tokens_no_cache/model"] = lambda: ar.generate(ref, use_cache=False)
@@ -257,8 +269,12 @@ def time_config(built: dict, runs: int, warmup: int, plan_runs: int = 0, no_cach
         put(f"ar_over_lapla_n{n}_plan_{q}", "ar_tokens/plan", f"{lap}/plan", q)
         put(f"n{n}_over_n1_plan_{q}", f"{lap}/plan", f"{one}/plan", q)
         put(f"ar_no_cache_over_lapla_n{n}_model_{q}", "ar_tokens_no_cache/model", f"{lap}/model", q)
-    pre, arm = ms["ar_tokens/prefill"]["p50"], ms["ar_tokens/model"]["p50"]
-    out["ar_split_ms"] = {"prefill_p50": pre, "per_decoding_step_p50": (arm - pre) / max(1, layout.future_steps - 1)}
+    if f"{lap}/heads" in ms and f"{one}/heads" in ms:
+        extra = ms[f"{lap}/heads"]["p50"] - ms[f"{one}/heads"]["p50"]
+        out["best_of_n_heads_ms"] = {"extra_p50": extra, "share_of_n1_model": extra / ms[f"{one}/model"]["p50"]}
+    ctx, pre, arm = (ms[f"ar_tokens/{k}"]["p50"] for k in ("context", "prefill", "model"))
+    out["ar_split_ms"] = {"context_p50": ctx, "prefill_p50": pre,
+                          "per_decoding_step_p50": (arm - ctx - pre) / max(1, layout.future_steps - 1)}
     return out
 
 

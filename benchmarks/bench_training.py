@@ -12,13 +12,16 @@ process:
 * ``step``: forward (Best-of-N loss, selector, VQA cross-entropy) + backward + AdamW on
   prepared batches, samples/s = batch / p50;
 * ``fit``: Lightning's ``Trainer.fit`` as the stage runs it (loader included), the p50 interval
-  between consecutive training batches.
+  between consecutive training batches;
+* ``thread_check``: the fine-tune step and the prior's training step at this run's torch threads
+  and at the stages' configured ``train.threads``, round-robin.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_training.py [--smoke]
 """
 
 from __future__ import annotations
 
+import itertools
 import sys
 import tempfile
 import time
@@ -93,6 +96,58 @@ def batch_clock():
     return BatchClock()
 
 
+def prior_step(pr, layout, seed: int):
+    """One training step of the prior (``prior`` section's shape and batch) on random-walk windows."""
+    import torch
+
+    from lapla.prior.features import features_from_poses
+    from lapla.prior.rvq_vae import ResidualVQVAE
+    from lapla.prior.train import prior_config
+
+    torch.manual_seed(seed)
+    model = ResidualVQVAE(prior_config(pr, layout.history_steps, layout.future_steps, layout.dt)).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=pr.train.lr)
+    g = torch.Generator().manual_seed(seed)
+    windows = torch.cumsum(torch.randn(4096, layout.history_steps + layout.future_steps + 1, 3, generator=g), dim=1)
+
+    def step():
+        idx = torch.randint(len(windows), (pr.train.batch_size,), generator=g)
+        loss, _ = model.loss(features_from_poses(windows[idx]))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    return step
+
+
+def thread_check(steps: dict, threads: int, rounds: int) -> dict:
+    """Each training step at this run's torch threads and at its stage's configured ones
+    (``prior.train.threads``, ``vla.train.threads``; 0 = torch's default), round-robin: on a busy
+    machine more intra-op threads than free cores make small steps much slower."""
+    import torch
+
+    default = torch.get_num_threads()
+    out = {}
+    try:
+        for name, (fn, stage) in steps.items():
+            counts = sorted({threads, stage or default})
+            fn()  # warm-up (the prior's first step runs its k-means init)
+            ms = {c: [] for c in counts}
+            for i in range(rounds + 1):
+                for c in counts:
+                    torch.set_num_threads(c)
+                    start = time.perf_counter()
+                    fn()
+                    if i:
+                        ms[c].append((time.perf_counter() - start) * 1e3)
+            res = {"stage_threads": stage or default, "ms": {str(c): stats(v) for c, v in ms.items()}}
+            res["stage_over_this"] = res["ms"][str(stage or default)]["p50"] / res["ms"][str(threads)]["p50"]
+            out[name] = res
+    finally:
+        torch.set_num_threads(default)
+    return out
+
+
 def run(opts: Options) -> dict:
     import lightning as L
     import torch
@@ -120,8 +175,7 @@ def run(opts: Options) -> dict:
 
         log("training: loader")
         loader_ms, batches = [], []
-        epoch = 0
-        while len(loader_ms) < warmup + loader_batches:
+        while len(loader_ms) < warmup + loader_batches:  # as many epochs as it takes
             it = iter(dm.train_dataloader())
             while len(loader_ms) < warmup + loader_batches:
                 s = time.perf_counter()
@@ -131,7 +185,6 @@ def run(opts: Options) -> dict:
                     break
                 loader_ms.append((time.perf_counter() - s) * 1e3)
                 batches.append(b)
-            epoch += 1
         loader_ms = loader_ms[warmup:]
 
         log("training: step")
@@ -149,6 +202,18 @@ def run(opts: Options) -> dict:
                 step_ms.append((time.perf_counter() - s) * 1e3)
             if not torch.isfinite(loss):
                 raise RuntimeError(f"training step {i}: loss is {float(loss)}")
+
+        log("training: thread counts")
+        cycle = itertools.cycle(batches)
+
+        def vla_step():
+            loss = module.losses(next(cycle))["loss"]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+        threads = thread_check({"prior_step": (prior_step(pr, layout, opts.seed), pr.train.threads),
+                                "vla_step": (vla_step, t.threads)}, opts.threads, 1 if opts.smoke else 10)
 
         log("training: Lightning fit")  # the same module, trained on (its weights do not change the timing)
         clock = batch_clock()
@@ -168,7 +233,8 @@ def run(opts: Options) -> dict:
             "candidates": params.num_candidates, "visual_tokens": int(train_enc.visual_ids.shape[1]),
             "parameters": model.parameter_counts(), "ms_per_batch": {"loader": loader, "step": step, "fit": fit},
             "samples_per_s": rate, "loader_over_step": rate["loader"] / rate["step"],
-            "runs": {"loader": len(loader_ms), "step": len(step_ms), "fit": len(fit_ms), "warmup": warmup}}
+            "runs": {"loader": len(loader_ms), "step": len(step_ms), "fit": len(fit_ms), "warmup": warmup},
+            "thread_check": threads}
 
 
 if __name__ == "__main__":

@@ -38,7 +38,13 @@ class Options:
     seed: int = 0
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The options, with paths inside the project relative to it (reports name no machine paths)."""
+        out = asdict(self)
+        for key in ("params", "repo", "workdir"):
+            if out[key] is not None:
+                path = Path(out[key]).resolve()
+                out[key] = path.relative_to(REPO).as_posix() if path.is_relative_to(REPO) else path.name
+        return out
 
 
 def add_options(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -38,91 +38,98 @@ def _met(ok) -> str:
     return "–" if ok is None else ("yes" if ok else "**no**")
 
 
-def goals(results: dict) -> list[dict]:
-    """One row per goal of the issue: what was measured, the goal, met or not, live or recorded."""
+def _row(key: str, item, what: str, value: str, goal: str = "–", met=None, source: str = "live") -> dict:
+    return {"key": key, "item": item, "what": what, "value": value, "goal": goal, "met": met, "source": source}
+
+
+def goals(results: dict, date: str | None = None) -> list[dict]:
+    """One row per goal of the issue: what was measured, the goal, met or not, live or recorded
+    (``date``: this run's; a live figure of an earlier run says its date)."""
     rows = []
     lat = _get(results, "planner_latency", "configs") or {}
-    for name in ("tiny", "mid_short", "mid_long"):
+    labels = {"tiny": "tiny default", "mid_short": "mid-size", "mid_long": "mid-size, long context"}
+    for name, label in labels.items():
         c = lat.get(name)
         if not c:
             continue
         n = c["candidates"]
         r = c["ratios"].get(f"ar_over_lapla_n{n}_model_p50")
-        label = {"tiny": "tiny default", "mid_short": "mid-size", "mid_long": "mid-size, long context"}[name]
-        rows.append({"key": f"latency_{name}", "item": 1, "what": f"AR ÷ LaPla latency, {label} ({c['parameters']['text_model'] / 1e6:.2f}M, "
-                                        f"{c['context_tokens']} ctx tokens), model p50",
-                     "value": _x(r), "goal": "≥ 3×", "met": None if r is None else r >= 3.0, "source": "live"})
-        if name == "tiny" and c["ratios"].get(f"ar_over_lapla_n{n}_plan_p50") is not None:
-            r = c["ratios"][f"ar_over_lapla_n{n}_plan_p50"]
-            rows.append({"key": "latency_tiny_plan", "item": 1, "what": "AR ÷ LaPla latency, tiny default, whole `plan` p50 (image tokenizer incl.)",
-                         "value": _x(r), "goal": "≥ 3×", "met": r >= 3.0, "source": "live"})
+        size = f"{c['parameters']['text_model'] / 1e6:.2f}M, {c['context_tokens']} ctx tokens"
+        rows.append(_row(f"latency_{name}", 1, f"AR ÷ LaPla latency, {label} ({size}), model p50", _x(r), "≥ 3×",
+                         None if r is None else r >= 3.0))
+        r = c["ratios"].get(f"ar_over_lapla_n{n}_plan_p50")
+        if r is not None:
+            rows.append(_row(f"latency_{name}_plan", 1, f"AR ÷ LaPla latency, {label}, whole `plan` p50 "
+                                                        "(image tokenizer incl.)", _x(r), "≥ 3×", r >= 3.0))
     for name in ("tiny", "mid_short"):
         c = lat.get(name)
         if not c:
             continue
         n = c["candidates"]
         r = c["ratios"].get(f"n{n}_over_n1_model_p50")
-        rows.append({"key": f"bon_{name}", "item": 2, "what": f"Best-of-N: N = {n} ÷ N = 1, {'tiny default' if name == 'tiny' else 'mid-size'}, "
-                                        f"model p50", "value": _x(r), "goal": "≤ 1.05×",
-                     "met": None if r is None else r <= 1.05, "source": "live"})
+        heads = c.get("best_of_n_heads_ms")
+        extra = (f"; the heads alone: +{heads['extra_p50']:.2f} ms = {heads['share_of_n1_model'] * 100:.1f}% of "
+                 "the N = 1 forward") if heads else ""
+        rows.append(_row(f"bon_{name}", 2, f"Best-of-N: N = {n} ÷ N = 1, {labels[name]}, model p50{extra}", _x(r),
+                         "≤ 1.05×", None if r is None else r <= 1.05))
     srv = results.get("serving")
     if srv and "overhead_ms" in srv:
         o = srv["overhead_ms"]
         v = o.get("grpc_step_minus_server_plan_p50", o["grpc_step_minus_plan_p50"])
-        rows.append({"key": "serving", "item": 3, "what": f"gRPC step ({srv['images_per_step']} images + egomotion + route "
-                                                          "+ drive) − its planner call, p50 per step (p50 step − p50 "
-                                                          f"in-process `plan`: {_ms(o['grpc_step_minus_plan_p50'])})",
-                     "value": _ms(v), "goal": "≤ 2 ms", "met": v <= 2.0, "source": "live"})
+        rows.append(_row("serving", 3, f"gRPC step ({srv['images_per_step']} images + egomotion + route + drive) − "
+                                       "its planner call, p50 per step (p50 step − p50 in-process `plan`: "
+                                       f"{_ms(o['grpc_step_minus_plan_p50'])})", _ms(v), "≤ 2 ms", v <= 2.0))
     tr = results.get("training")
     if tr and "samples_per_s" in tr:
-        v = tr["loader_over_step"]
-        rows.append({"key": "loader", "item": 4, "what": f"loader ÷ fine-tune step, samples/s ({tr['samples_per_s']['loader']:.0f} vs "
-                                        f"{tr['samples_per_s']['step']:.1f})", "value": _x(v), "goal": "≥ 5×",
-                     "met": v >= 5.0, "source": "live"})
+        v, rate = tr["loader_over_step"], tr["samples_per_s"]
+        rows.append(_row("loader", 4, f"loader ÷ fine-tune step, samples/s ({rate['loader']:.0f} vs "
+                                      f"{rate['step']:.1f})", _x(v), "≥ 5×", v >= 5.0))
     pipe = results.get("pipeline")
     if pipe:
         cold = pipe.get("cold")
         if cold:
             total = cold.get("total_with_install_s", cold.get("repro_s"))
             what = "cold `make install` + `dvc repro`" if cold.get("install") else "cold `dvc repro` (install not timed)"
-            rows.append({"key": "cold", "item": 5, "what": what, "value": _s(total), "goal": "≤ 15 min",
-                         "met": total <= 900, "source": f"recorded {cold['date'][:10]} (`--cold`)"})
+            rows.append(_row("cold", 5, what, _s(total), "≤ 15 min", total <= 900,
+                             f"recorded {cold['date'][:10]} (`--cold`)"))
         rec = _get(pipe, "recorded", "summary") or {}
         if rec.get("recorded"):
-            rows.append({"key": "recorded_sum", "item": 5, "what": f"sum of the stages' recorded run times ({rec['recorded']}/{rec['stages']} "
-                                            "stages; start-up excluded)", "value": _s(rec["sum_s"]), "goal": "≤ 15 min",
-                         "met": None if cold else rec["sum_s"] <= 900,
-                         "source": f"recorded {rec['last_end'][:10]} (MLflow)"})
+            rows.append(_row("recorded_sum", 5, f"sum of the stages' recorded run times ({rec['recorded']}/"
+                                                f"{rec['stages']} stages; start-up excluded)", _s(rec["sum_s"]),
+                             "≤ 15 min", None if cold else rec["sum_s"] <= 900,
+                             f"recorded {rec['last_end'][:10]} (MLflow)"))
         noop = pipe.get("noop") or {}
-        rows.append({"key": "noop", "item": 5, "what": "no-op `dvc repro`" + (" (smoke project)" if pipe.get("smoke") else ""),
-                     "value": _s(_get(noop, "s", "p50")) if noop.get("measured") else f"not measured: {noop.get('reason')}",
-                     "goal": "≤ 10 s", "met": (_get(noop, "s", "p50") <= 10.0) if noop.get("measured") else None,
-                     "source": "live"})
-    sim = results.get("simulator")
-    rig = results.get("camera_rig")
+        p50 = _get(noop, "s", "p50") if noop.get("measured") else None
+        rows.append(_row("noop", 5, "no-op `dvc repro`" + (" (smoke project)" if pipe.get("smoke") else ""),
+                         _s(p50) if p50 is not None else f"not measured: {noop.get('reason')}", "≤ 10 s",
+                         None if p50 is None else p50 <= 10.0))
+    rig, sim = results.get("camera_rig"), results.get("simulator")
     if rig and "ms_per_step" in rig:
-        rows.append({"key": "rig", "item": 6, "what": f"camera rig, {rig['views']} views {rig['size']}², render per step p50",
-                     "value": _ms(rig["ms_per_step"]["render"]["p50"]), "goal": "–", "met": None, "source": "live"})
+        rows.append(_row("rig", 6, f"camera rig, {rig['views']} views {rig['size']}², render per step p50",
+                         _ms(rig["ms_per_step"]["render"]["p50"])))
     if sim and "metadrive" in sim:
-        rows.append({"key": "metadrive", "item": 6, "what": "MetaDrive steps/s (0.1 s steps), p50",
-                     "value": f"{sim['metadrive']['steps_per_s']['p50']:.0f}", "goal": "–", "met": None,
-                     "source": "live"})
+        rows.append(_row("metadrive", 6, "MetaDrive steps/s (0.1 s steps), p50",
+                         f"{sim['metadrive']['steps_per_s']['p50']:.0f}"))
         cl = sim.get("closed_loop") or {}
         for name, r in (cl.get("rows") or {}).items():
             shards = "" if r["complete"] else f", {r['shards']}/{cl['shards_expected']} shards"
-            rows.append({"key": f"closed_loop_{name}", "item": 6,
-                         "what": f"closed loop, row `{name}`: {r['scenarios']} scenarios{shards}, wall time "
-                                 "(shards summed)", "value": _s(r["wall_s"]), "goal": "≤ 10 min (60 scenarios)",
-                         "met": (r["wall_s"] <= 600) if r["scenarios"] == 60 else None,
-                         "source": f"recorded {r['ended'][:10]} (shard timing.json)"})
+            rows.append(_row(f"closed_loop_{name}", 6, f"closed loop, row `{name}`: {r['scenarios']} scenarios{shards}, "
+                                                       "wall time (shards summed)", _s(r["wall_s"]),
+                             "≤ 10 min (60 scenarios)", (r["wall_s"] <= 600) if r["scenarios"] == 60 else None,
+                             f"recorded {r['ended'][:10]} (shard timing.json)"))
         if not cl.get("recorded"):
-            rows.append({"key": "closed_loop", "item": 6, "what": "closed loop, 60 scenarios",
-                         "value": f"not recorded: {cl.get('reason', '')}", "goal": "≤ 10 min", "met": None,
-                         "source": "–"})
+            rows.append(_row("closed_loop", 6, "closed loop, 60 scenarios", f"not recorded: {cl.get('reason', '')}",
+                             "≤ 10 min", None, "–"))
+    bench_of = {"latency": "planner_latency", "bon": "planner_latency", "serving": "serving", "loader": "training",
+                "noop": "pipeline", "rig": "camera_rig", "metadrive": "simulator"}
+    for row in rows:
+        name = next((b for k, b in bench_of.items() if row["key"].startswith(k)), None)
+        ran = _get(results, name, "run", "date") if name else None
+        if row["source"] == "live" and date and ran and ran != date:
+            row["source"] = f"live {ran[:10]} (earlier run)"
     for name, res in results.items():
         if "error" in res:
-            rows.append({"key": f"error_{name}", "item": "!", "what": f"{name} failed", "value": res["error"][:120], "goal": "–", "met": None,
-                         "source": "live"})
+            rows.append(_row(f"error_{name}", "!", f"{name} failed", res["error"][:120]))
     return rows
 
 
@@ -133,8 +140,8 @@ def header(summary: dict) -> str:
     return (f"Run {summary['date']} on {m['cpu']}, {m['usable_cores']} usable cores ({m['logical_cores']} logical), "
             f"torch {m['torch']} with {m['torch_threads']} thread(s), Python {m['python']}; load average "
             f"{' / '.join(f'{x:.1f}' for x in load[:3]) or '?'} at the start (other processes share the cores: "
-            f"absolute times are noisy, the ratios are measured side by side). `make bench` took "
-            f"{_s(summary['seconds'])}.{smoke}")
+            f"absolute times are noisy, the ratios are measured side by side); "
+            f"{', '.join(summary['benchmarks'])} took {_s(summary['seconds'])}.{smoke}")
 
 
 def goals_table(rows: list[dict]) -> str:
@@ -150,7 +157,7 @@ def details(results: dict) -> str:
     if lat:
         parts += ["### 1–2. Planner latency (ms, p50 / p99; model forward on a prepared batch)", "",
                   "| config | text params | ctx tokens | runs | LaPla N | LaPla N = 1 | ar_tokens | AR ÷ LaPla | "
-                  "N ÷ 1 | AR prefill | AR per step |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "N ÷ 1 | AR context + prefill | AR per step |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         for name, c in lat.items():
             n, ms = c["candidates"], c["ms"]
 
@@ -161,7 +168,8 @@ def details(results: dict) -> str:
             parts.append(f"| {name} | {c['parameters']['text_model'] / 1e6:.2f}M | {c['context_tokens']} | {runs} | "
                          f"{pp(f'lapla_n{n}/model')} | {pp('lapla_n1/model')} | {pp('ar_tokens/model')} | "
                          f"{_x(c['ratios'].get(f'ar_over_lapla_n{n}_model_p50'))} | "
-                         f"{_x(c['ratios'].get(f'n{n}_over_n1_model_p50'))} | {c['ar_split_ms']['prefill_p50']:.1f} | "
+                         f"{_x(c['ratios'].get(f'n{n}_over_n1_model_p50'))} | "
+                         f"{c['ar_split_ms'].get('context_p50', 0.0):.1f} + {c['ar_split_ms']['prefill_p50']:.1f} | "
                          f"{c['ar_split_ms']['per_decoding_step_p50']:.1f} |")
         tiny = lat.get("tiny")
         if tiny and "ar_tokens_no_cache/model" in tiny["ms"]:
@@ -191,6 +199,12 @@ def details(results: dict) -> str:
                   "| loader | step (fwd + bwd + AdamW) | Lightning fit | image tokenization |", "|---|---|---|---|",
                   f"| {r['loader']:.0f} samples/s | {r['step']:.1f} samples/s | {r['fit']:.1f} samples/s | "
                   f"{r['encode_frames']:.1f} frames/s |", ""]
+        for name, c in (tr.get("thread_check") or {}).items():
+            per = ", ".join(f"{k} thread(s) {v['p50']:.0f} ms" for k, v in c["ms"].items())
+            parts += [f"- {name.replace('_', ' ')} p50: {per}; the stage's {c['stage_threads']} thread(s) ÷ this "
+                      f"run's: {_x(c['stage_over_this'])}"]
+        if tr.get("thread_check"):
+            parts.append("")
     pipe = results.get("pipeline")
     if pipe:
         rec = pipe["recorded"]
@@ -241,12 +255,13 @@ def details(results: dict) -> str:
 
 
 def table(summary: dict) -> str:
-    rows = goals(summary["results"])
+    rows = goals(summary["results"], summary["date"])
     return "\n".join(["## Benchmarks", "", header(summary), "", goals_table(rows), "", details(summary["results"])])
 
 
 def readme_block(summary: dict) -> str:
-    return "\n".join([BEGIN, header(summary), "", goals_table(goals(summary["results"])), END])
+    return "\n".join([BEGIN, header(summary), "", goals_table(goals(summary["results"], summary["date"])),
+                      "", "Details: `reports/bench/table.md`.", END])
 
 
 def update_readme(text: str, summary: dict) -> str:

@@ -4,7 +4,9 @@ Writes ``reports/bench/<name>.json`` per benchmark (its figures, the options, th
 load average before and after it, its duration), ``reports/bench/summary.json`` (all of them and
 the goal rows) and ``reports/bench/table.md`` (the goals table and the details); ``--readme``
 also replaces the README's table between the ``bench:begin`` / ``bench:end`` markers. A benchmark
-that fails is recorded with its error and the others still run (exit code 1 at the end).
+that fails is recorded with its error and the others still run (exit code 1 at the end). With
+``--only``, the table also shows the other benchmarks' latest results from the output directory,
+each with its own date.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/run.py [--smoke] [--only serving,training] [--readme]
 
@@ -70,9 +72,19 @@ def main(argv=None) -> int:
         results[name] = result
         write_json(out / f"{name}.json", {**result, "machine": about})
         log(f"bench: {name} done in {result['run']['seconds']:.0f} s")
+    reused = {}
+    for name in BENCHMARKS:  # with --only: the other benchmarks' latest results, marked with their dates
+        path = out / f"{name}.json"
+        if name not in results and path.is_file():
+            old = json.loads(path.read_text())
+            if old.get("smoke") == opts.smoke and "run" in old:
+                old.pop("machine", None)
+                reused[name] = old["run"]["date"]
+                results[name] = old
+    results = {k: results[k] for k in BENCHMARKS if k in results}
     summary = {"date": date, "machine": about, "smoke": opts.smoke, "seconds": time.perf_counter() - start,
-               "benchmarks": names, "results": results}
-    summary["goals"] = report.goals(results)
+               "benchmarks": names, "reused": reused, "results": results}
+    summary["goals"] = report.goals(results, date)
     write_json(out / "summary.json", summary)
     text = report.table(summary)
     from lapla.io import atomic_file

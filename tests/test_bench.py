@@ -47,7 +47,8 @@ def test_smoke_run_writes_every_report(smoke):
     assert set(lat) == {"tiny", "mid_short", "mid_long"}
     for name, c in lat.items():
         n = c["candidates"]
-        for k in (f"lapla_n{n}/model", "lapla_n1/model", "ar_tokens/model", "ar_tokens/prefill", "batch"):
+        for k in (f"lapla_n{n}/model", "lapla_n1/model", "ar_tokens/model", "ar_tokens/prefill", "ar_tokens/context",
+                  "batch"):
             _stat(c["ms"][k])
         assert c["ratios"][f"ar_over_lapla_n{n}_model_p50"] > 0 and c["ratios"][f"n{n}_over_n1_model_p50"] > 0
         assert c["context_tokens"] == c["sequence_tokens"] - c["future_steps"] > c["visual_tokens"]
@@ -65,6 +66,8 @@ def test_smoke_run_writes_every_report(smoke):
     tr = json.loads((out / "training.json").read_text())
     assert set(tr["samples_per_s"]) == {"loader", "step", "fit", "encode_frames"}
     assert tr["loader_over_step"] == pytest.approx(tr["samples_per_s"]["loader"] / tr["samples_per_s"]["step"])
+    for check in (tr["thread_check"]["prior_step"], tr["thread_check"]["vla_step"]):
+        assert "1" in check["ms"] and str(check["stage_threads"]) in check["ms"] and check["stage_over_this"] > 0
 
     pipe = json.loads((out / "pipeline.json").read_text())
     assert pipe["noop"]["measured"] is True and "smoke" in pipe["noop"]["project"]  # never the project itself
@@ -104,13 +107,18 @@ def test_goals_judge_the_figures():
     assert rows["loader"]["met"] is True and rows["noop"]["met"] is True
     bad = {g["key"]: g for g in report.goals(_results(2.0, 1.2, 7.0, 3.0, 12.0))}
     assert not any(bad[k]["met"] for k in ("latency_tiny", "bon_tiny", "serving", "loader", "noop"))
+    older = _results(3.4, 1.02, 1.5, 10.0, 4.0)
+    older["serving"]["run"] = {"date": "2029-12-31T00:00:00+00:00"}
+    older["training"]["run"] = {"date": "2030-01-01T00:00:00+00:00"}
+    dated = {g["key"]: g["source"] for g in report.goals(older, "2030-01-01T00:00:00+00:00")}
+    assert dated["serving"] == "live 2029-12-31 (earlier run)" and dated["loader"] == "live"
     missing = report.goals({"pipeline": {"noop": {"measured": False, "reason": "2 stage(s) out of date"},
                                          "recorded": {"summary": {}}, "cold": None}})
     assert missing[0]["met"] is None and "out of date" in missing[0]["value"]
 
 
 def test_readme_block_is_replaced_in_place():
-    summary = {"date": "2030-01-01T00:00:00+00:00", "smoke": False, "seconds": 300.0,
+    summary = {"date": "2030-01-01T00:00:00+00:00", "smoke": False, "seconds": 300.0, "benchmarks": ["serving"],
                "machine": {"cpu": "Some CPU", "usable_cores": 2, "logical_cores": 2, "torch": "2.x",
                            "torch_threads": 1, "python": "3.11", "load_average": [0.5, 0.4, 0.3]},
                "results": _results(3.4, 1.02, 1.5, 10.0, 4.0)}
@@ -122,3 +130,25 @@ def test_readme_block_is_replaced_in_place():
         report.update_readme("# no markers\n", summary)
     readme = (REPO / "README.md").read_text()
     assert readme.count(report.BEGIN) == 1 and readme.count(report.END) == 1  # `make bench --readme` has its block
+
+
+@pytest.mark.slow
+def test_cold_repro_times_each_stage_in_a_throwaway_clone(tmp_path):
+    import bench_pipeline
+
+    repo = tmp_path / "project"
+    repo.mkdir()
+    (repo / "params.yaml").write_text("word: a\n")
+    (repo / "dvc.yaml").write_text("stages:\n  first:\n    cmd: cp params.yaml a.txt\n    params: [word]\n"
+                                   "    outs: [a.txt]\n  second:\n    cmd: cp a.txt b.txt\n    deps: [a.txt]\n"
+                                   "    outs: [b.txt]\n")
+    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
+           "GIT_COMMITTER_EMAIL": "t@t"}
+    dvc = str(Path(sys.executable).parent / "dvc")
+    for cmd in (["git", "init", "-q"], [dvc, "init", "-q"], ["git", "add", "-A"], ["git", "commit", "-q", "-m", "x"]):
+        subprocess.run(cmd, cwd=repo, env=env, check=True, capture_output=True)
+    result = bench_pipeline.cold(repo, install=False, workdir=str(tmp_path))
+    assert list(result["stages_s"]) == ["first", "second"] and all(v > 0 for v in result["stages_s"].values())
+    assert result["repro_s"] >= sum(result["stages_s"].values()) * 0.99 and result["noop_after_s"] > 0
+    assert not (repo / "a.txt").exists()  # the project itself is untouched: the clone ran
+    assert not list(tmp_path.glob("lapla_cold_*"))  # and the clone is gone
