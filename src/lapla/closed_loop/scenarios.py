@@ -137,7 +137,6 @@ def generate(count: int, start_seed: int, duration_s: float, warmup_s: float, lo
 
 
 def main(argv=None) -> int:
-    import metadrive  # noqa: F401  (its version goes into the file)
     from importlib.metadata import version
 
     ap = argparse.ArgumentParser(description="generate the closed-loop scenario file")
