@@ -70,7 +70,7 @@ prior:                             # the residual VQ-VAE trajectory prior
     weight_decay: 0.0
     val_every: 500
     val_windows: 8192
-    threads: 2                     # torch threads, fixed so results do not depend on OMP_NUM_THREADS
+    threads: 1                     # torch threads, fixed (results do not depend on OMP_NUM_THREADS); 1 is fastest for these tiny batches
 
 quantizers:                        # the paper's quantization table, regenerated
   steps: 500
@@ -114,7 +114,7 @@ vla:                               # the LaPla VLA fine-tuning (finetune stage);
     lora_lr: 0.002
     num_workers: 0
     deterministic: true
-    threads: 2                     # torch threads, fixed so results do not depend on OMP_NUM_THREADS
+    threads: 1                     # torch threads, fixed (results do not depend on OMP_NUM_THREADS); 1 is fastest for these tiny batches
 
 eval_open:                         # open-loop L2 / collision, ST-P3 and UniAD conventions
   planner: models/planner          # the finetune artifact; null scores the baselines only
