@@ -257,10 +257,9 @@ def one_process_group(monkeypatch):
         monkeypatch.setenv(var, "unset")
         monkeypatch.delenv(var)
     yield
-    import torch.distributed as dist
+    from lapla.distributed.deepspeed_cpu import forget_process_groups
 
-    if dist.is_available() and dist.is_initialized():
-        dist.destroy_process_group()
+    forget_process_groups()
 
 
 def test_finetune_deepspeed_one_process(tmp_path, one_process_group):

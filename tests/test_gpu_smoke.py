@@ -70,10 +70,9 @@ def one_process_group(monkeypatch):
         monkeypatch.delenv(var)
     monkeypatch.setenv("DS_ACCELERATOR", "cpu")
     yield
-    import torch.distributed as dist
+    from lapla.distributed.deepspeed_cpu import forget_process_groups
 
-    if dist.is_available() and dist.is_initialized():
-        dist.destroy_process_group()
+    forget_process_groups()
 
 
 def test_finetune_deepspeed_bf16_on_cpu(smoke, tmp_path, one_process_group):

@@ -60,6 +60,25 @@ def disable_shm_comm() -> None:
     deepspeed.ops.__compatible_ops__[SHM_OP] = False  # one dict per process, edits persist
 
 
+def forget_process_groups() -> None:
+    """Destroy this process's default process group and the groups DeepSpeed caches at module level
+    (its data-parallel and world groups), so a second DeepSpeed fit in the same process (a notebook,
+    a test session) forms fresh ones instead of broadcasting over a destroyed group."""
+    import torch.distributed as dist
+    from deepspeed.utils import groups
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+    for name in ("_WORLD_GROUP", "_ZERO_PARAM_INTRA_PARALLEL_GROUP", "_DATA_PARALLEL_GROUP", "_MODEL_PARALLEL_GROUP",
+                 "_TENSOR_MODEL_PARALLEL_GROUP", "mpu"):
+        if hasattr(groups, name):
+            setattr(groups, name, None)
+    for name in ("_EXPERT_PARALLEL_GROUP", "_EXPERT_PARALLEL_GROUP_RANKS", "_EXPERT_DATA_PARALLEL_GROUP",
+                 "_EXPERT_DATA_PARALLEL_GROUP_RANKS", "_ALL_TO_ALL_GROUP"):
+        if isinstance(getattr(groups, name, None), dict):
+            getattr(groups, name).clear()
+
+
 class DeepSpeedCPUStrategy(DeepSpeedStrategy):
     """``DeepSpeedStrategy`` for ``Trainer(accelerator="cpu")``: ZeRO stage 2 or 3 over gloo.
 
