@@ -33,7 +33,7 @@ repro: install
 	PATH=$(abspath $(VENV))/bin:$$PATH dvc repro
 
 test: install
-	PATH=$(abspath $(VENV))/bin:$$PATH $(PY) -m pytest -q
+	PATH=$(abspath $(VENV))/bin:$$PATH $(PY) -m pytest -q -n 2 --dist loadfile  # two workers, a test file each
 
 # Run the pipeline as a DVC experiment with a scale-up profile's overrides (validated first).
 exp: install
