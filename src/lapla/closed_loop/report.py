@@ -85,8 +85,9 @@ def timing_summary(timings: list[dict]) -> dict:
     drive = np.concatenate([np.asarray(t["drive_s"], np.float64) for t in timings]) if timings else np.zeros(0)
     plan = np.concatenate([np.asarray(t["plan_s"], np.float64) for t in timings]) if timings else np.zeros(0)
     replan = np.concatenate([np.asarray(t["replan_s"], np.float64) for t in timings]) if timings else np.zeros(0)
-    out = {"wall_s": float(sum(t["wall_s"] for t in timings)), "sim_s": float(sum(t["sim_s"] for t in timings)),
-           "render_s": float(sum(t["render_s"] for t in timings)), "drives": int(drive.size)}
+    out = {key: float(sum(t.get(key, 0.0) for t in timings))
+           for key in ("wall_s", "sim_s", "reset_s", "env_s", "render_s", "score_s")}
+    out["drives"] = int(drive.size)
     if drive.size:
         out.update({
             "planner_fps": float(replan.size / replan.sum()),

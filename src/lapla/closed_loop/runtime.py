@@ -176,8 +176,10 @@ def run_scenario(scenario, settings: RuntimeSettings, link: PlannerLink | None =
     n_steps = int(round(scenario.duration_s * SIM_HZ))
     warmup_steps = int(round(warmup_s * SIM_HZ))
     every = settings.replan_every
+    t0 = time.perf_counter()
     env = make_env(scenario, n_steps)
-    timing = {"drive_s": [], "plan_s": [], "replan_s": [], "render_s": 0.0, "sim_s": 0.0, "score_s": 0.0}
+    timing = {"drive_s": [], "plan_s": [], "replan_s": [], "render_s": 0.0, "sim_s": 0.0, "score_s": 0.0,
+              "env_s": time.perf_counter() - t0}  # env_s: creating and closing the MetaDrive env
     frames = []
     try:
         t0 = time.perf_counter()
@@ -278,7 +280,9 @@ def run_scenario(scenario, settings: RuntimeSettings, link: PlannerLink | None =
         if link is not None:
             link.client.close_session(session_id or scenario.id)
     finally:
+        t0 = time.perf_counter()
         env.close()
+        timing["env_s"] += time.perf_counter() - t0
     summary = metrics.summarize(steps, scenario.route_m, warmup_steps, SIM_DT)
     summary["ended"] = ended
     summary["handover_t"] = handover_t

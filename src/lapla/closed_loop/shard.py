@@ -9,7 +9,9 @@ one session on it.
 from __future__ import annotations
 
 import csv
+import importlib
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -47,7 +49,7 @@ def run_shard(params, row: str, shard: int, out_dir: str | Path, progress: bool 
     settings = settings_from(params, scenario_set)
     out = Path(out_dir)
     rows, timing = [], {"row": row, "shard": shard, "scenarios": [s.id for s in todo], "drive_s": [], "plan_s": [],
-                        "replan_s": [], "render_s": 0.0, "sim_s": 0.0, "score_s": 0.0, "reset_s": 0.0,
+                        "replan_s": [], "render_s": 0.0, "sim_s": 0.0, "score_s": 0.0, "reset_s": 0.0, "env_s": 0.0,
                         "scenario_file_version": scenario_set.version, "planner": None, "planner_digest": None}
     start = time.perf_counter()
 
@@ -60,7 +62,7 @@ def run_shard(params, row: str, shard: int, out_dir: str | Path, progress: bool 
             wall = time.perf_counter() - t0
             for key in ("drive_s", "plan_s", "replan_s"):
                 timing[key].extend(r.timing[key])
-            for key in ("render_s", "sim_s", "score_s", "reset_s"):
+            for key in ("render_s", "sim_s", "score_s", "reset_s", "env_s"):
                 timing[key] += r.timing[key]
             fps = len(r.timing["replan_s"]) / sum(r.timing["replan_s"]) if r.timing["replan_s"] else None
             rows.append({"planner": row, "scenario": scn.id, "map": scn.map, "map_seed": scn.map_seed,
@@ -81,9 +83,13 @@ def run_shard(params, row: str, shard: int, out_dir: str | Path, progress: bool 
         planner_dir = resolve_planner(params.planners[row])
         timing["planner"], timing["planner_digest"] = str(params.planners[row]), artifact_digest(planner_dir)
         t0 = time.perf_counter()
+        # the server takes ~10 s to come up (torch, the planner): import MetaDrive (~4 s) meanwhile
+        warm = threading.Thread(target=importlib.import_module, args=("metadrive.envs",), daemon=True)
+        warm.start()
         server = ServerProcess(planner_dir, host="127.0.0.1", port=0)
         try:  # not `with`: an interrupt while the server starts up must stop it too
             server.start()
+            warm.join()
             timing["server_start_s"] = time.perf_counter() - t0
             with DriverClient(server, timeout_s=params.server_timeout_s) as client:
                 drive_all(PlannerLink(client, planner_dir))
