@@ -228,6 +228,7 @@ stages:
     outs:
       - reports/eval_closed/shards/${item.planner}-${item.shard}:
           cache: false
+      - reports/eval_closed/gifs/${item.planner}-${item.shard}   # rollout GIFs: DVC cache, not git
 
   eval_closed_report:              # merge the shards; fails naming any missing shard or scenario
     cmd: python pipeline/eval_closed_report.py

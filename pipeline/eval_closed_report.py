@@ -43,8 +43,8 @@ def main() -> int:
         tmp.replace(out / "scenarios.csv")
         for path in (out / "metrics.json", out / "table.md", out / "scenarios.csv"):
             mlflow.log_artifact(str(path))
-        for gif in sorted((out / "shards").glob("*/gifs/*.gif")):
-            mlflow.log_artifact(str(gif), f"gifs/{gif.parent.parent.name.rsplit('-', 1)[0]}")
+        for gif in sorted((out / "gifs").glob("*/*.gif")):  # present unless only the shards were pulled
+            mlflow.log_artifact(str(gif), f"gifs/{gif.parent.name.rsplit('-', 1)[0]}")
     print(merged["table"])
     return 0
 

@@ -85,9 +85,10 @@ def test_planner_shard_drove_through_the_server(project):
     assert all(p <= dr for p, dr in zip(timing["plan_s"], timing["drive_s"]))  # the planner runs inside the drive RPC
     from PIL import Image
 
-    with Image.open(d / "gifs" / "s0.gif") as gif:
+    gifs = project["root"] / "reports" / "eval_closed" / "gifs" / "lapla-0"
+    with Image.open(gifs / "s0.gif") as gif:
         assert gif.n_frames == 25 and gif.size == (240, 240)  # 5 s at a frame every 0.2 s
-    assert not (d / "gifs" / "s1.gif").exists()
+    assert [p.name for p in gifs.iterdir()] == ["s0.gif"]
     assert json.loads((d / "mlflow_run.json").read_text())["run_id"]
 
 

@@ -31,6 +31,11 @@ def shard_dir(root: str | Path, row: str, shard: int) -> Path:
     return Path(root) / "shards" / f"{row}-{shard}"
 
 
+def gif_dir(root: str | Path, row: str, shard: int) -> Path:
+    """A shard's GIFs: a DVC-cached out of their own (binary, a few MB: not for git)."""
+    return Path(root) / "gifs" / f"{row}-{shard}"
+
+
 def row_label(row: str, params) -> str:
     """The table's name of a row: ``IDM expert``, ``ar_tokens``, or ``LaPla <variant>``."""
     if row == EXPERT:

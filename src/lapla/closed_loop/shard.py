@@ -1,5 +1,6 @@
 """One shard of one row: its scenarios driven through a real ``lapla serve`` process (or by the
-IDM expert), written as ``<shard dir>/scenarios.csv``, ``timing.json`` and ``gifs/<scenario>.gif``.
+IDM expert), written as ``<shard dir>/scenarios.csv`` and ``timing.json``, and the rollout GIFs of
+its ``gif_scenarios`` as ``<gif dir>/<scenario>.gif``.
 
 A row's planner server is started once per shard (``ServerProcess``: a child process on
 127.0.0.1, an OS-chosen port, ready when its health check answers SERVING) and every scenario is
@@ -33,9 +34,9 @@ def settings_from(params, scenario_set) -> RuntimeSettings:
                            gains=Gains(**params.controller.model_dump()), gif_every=params.gif_every)
 
 
-def run_shard(params, row: str, shard: int, out_dir: str | Path, progress: bool = True) -> dict:
-    """Drive shard ``shard`` of row ``row`` (a key of ``params.planners`` or ``expert``) and write
-    its files into ``out_dir``; returns the timing facts."""
+def run_shard(params, row: str, shard: int, out_dir: str | Path, gif_dir: str | Path, progress: bool = True) -> dict:
+    """Drive shard ``shard`` of row ``row`` (a key of ``params.planners`` or ``expert``), write its
+    files into ``out_dir`` and its GIFs into ``gif_dir``; returns the timing facts."""
     import dataclasses
 
     from lapla.closed_loop.gif import write_gif
@@ -69,7 +70,7 @@ def run_shard(params, row: str, shard: int, out_dir: str | Path, progress: bool 
                          "traffic_density": scn.traffic_density, "duration_s": scn.duration_s, **r.summary,
                          "planner_fps": fps, "wall_s": wall})
             if r.frames:
-                write_gif(r.frames, out / "gifs" / f"{scn.id}.gif", SIM_DT * settings.gif_every)
+                write_gif(r.frames, Path(gif_dir) / f"{scn.id}.gif", SIM_DT * settings.gif_every)
             s = r.summary
             bar.set_postfix_str(f"{scn.id}: RC {s['route_completion']:.0f}% FC {int(s['fault_collision'])} "
                                 f"OR {int(s['offroad'])}")
