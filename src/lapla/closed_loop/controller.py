@@ -22,23 +22,12 @@ the car stays within 0.07 m (mean) / 0.1 m (worst) of a curve and 0.1 m / 0.4 m 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from lapla.config.eval_closed import ControllerParams
 
-@dataclass(frozen=True)
-class Gains:
-    lookahead_min_m: float = 4.0
-    lookahead_s: float = 0.6
-    wheelbase_m: float = 2.47
-    max_steer_deg: float = 40.0
-    kp: float = 0.4
-    ki: float = 0.1
-    kd: float = 0.0
-    integral_limit: float = 3.0
-    speed_preview_s: float = 0.3
-    stop_speed: float = 0.3
+# The gains are the eval_closed.controller params themselves (one set of defaults and bounds).
+Gains = ControllerParams
 
 
 class Controller:

@@ -19,7 +19,6 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lapla.closed_loop import scenarios as scenario_file
-from lapla.closed_loop.controller import Gains
 from lapla.closed_loop.runtime import SIM_DT, PlannerLink, RuntimeSettings, run_scenario
 from lapla.config.eval_closed import EXPERT
 
@@ -31,7 +30,7 @@ COLUMNS = ("planner", "scenario", "map", "map_seed", "traffic_density", "duratio
 
 def settings_from(params, scenario_set) -> RuntimeSettings:
     return RuntimeSettings(warmup_s=scenario_set.warmup_s, replan_hz=params.replan_hz,
-                           gains=Gains(**params.controller.model_dump()), gif_every=params.gif_every)
+                           gains=params.controller, gif_every=params.gif_every)
 
 
 def run_shard(params, row: str, shard: int, out_dir: str | Path, gif_dir: str | Path, progress: bool = True) -> dict:

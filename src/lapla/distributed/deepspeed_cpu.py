@@ -38,19 +38,24 @@ from lightning.pytorch.strategies.ddp import DDPStrategy
 SHM_OP = "deepspeed_shm_comm"
 
 
-def use_cpu_accelerator() -> None:
-    """Pin DeepSpeed's accelerator to CPU; call before ``import deepspeed``.
+def pin_accelerator(name: str, strategy: str) -> None:
+    """Pin DeepSpeed's accelerator to ``name`` (cpu, npu, ...); call before ``import deepspeed``.
 
     If DeepSpeed was already imported and resolved another accelerator, raise: its modules cache
     the accelerator at import time, so switching afterwards is not safe."""
-    os.environ["DS_ACCELERATOR"] = "cpu"
+    os.environ["DS_ACCELERATOR"] = name
     if "deepspeed" in sys.modules:
         from deepspeed.accelerator import real_accelerator
 
         current = real_accelerator.ds_accelerator
-        if current is not None and current.device_name() != "cpu":
+        if current is not None and current.device_name() != name:
             raise RuntimeError(f"deepspeed was imported with the {current.device_name()!r} accelerator before "
-                               "DeepSpeedCPUStrategy was built; set DS_ACCELERATOR=cpu before importing deepspeed")
+                               f"{strategy} was built; set DS_ACCELERATOR={name} before importing deepspeed")
+
+
+def use_cpu_accelerator() -> None:
+    """Pin DeepSpeed's accelerator to CPU (see :func:`pin_accelerator`)."""
+    pin_accelerator("cpu", "DeepSpeedCPUStrategy")
 
 
 def disable_shm_comm() -> None:

@@ -20,8 +20,6 @@ Nothing here imports ``torch_npu`` on a machine that lacks it.
 from __future__ import annotations
 
 import importlib
-import os
-import sys
 from typing import Any
 
 import torch
@@ -111,15 +109,10 @@ class NPUAccelerator(Accelerator):
 
 
 def use_npu_accelerator() -> None:
-    """Pin DeepSpeed's accelerator to the NPU; call before ``import deepspeed``."""
-    os.environ["DS_ACCELERATOR"] = "npu"
-    if "deepspeed" in sys.modules:
-        from deepspeed.accelerator import real_accelerator
+    """Pin DeepSpeed's accelerator to the NPU (see ``deepspeed_cpu.pin_accelerator``)."""
+    from lapla.distributed.deepspeed_cpu import pin_accelerator
 
-        current = real_accelerator.ds_accelerator
-        if current is not None and current.device_name() != "npu":
-            raise RuntimeError(f"deepspeed was imported with the {current.device_name()!r} accelerator before "
-                               "DeepSpeedNPUStrategy was built; set DS_ACCELERATOR=npu before importing deepspeed")
+    pin_accelerator("npu", "DeepSpeedNPUStrategy")
 
 
 class DeepSpeedNPUStrategy(DeepSpeedStrategy):
