@@ -202,13 +202,14 @@ stages:
     outs:
       - reports/eval_open/table.md:
           cache: false
+      - models/baselines            # eval_open.baselines_output: constant_velocity/, ego_mlp/ (closed-loop rows)
     plots:
       - reports/eval_open/bev:
           cache: false
 
   eval_closed:                     # closed loop: one shard of one row (a planner through `lapla serve`, or the IDM expert)
     matrix:
-      planner: [lapla, ar_tokens, expert]   # the keys of eval_closed.planners, then expert
+      planner: [lapla, ar_tokens, constant_velocity, ego_mlp, expert]   # the keys of eval_closed.planners, then expert
       shard: [0, 1, 2, 3]                   # 0 .. eval_closed.shards - 1 (the merge checks every one)
     cmd: python pipeline/eval_closed.py ${item.planner} ${item.shard}
     deps:
@@ -216,6 +217,8 @@ stages:
       - src/lapla/closed_loop
       - src/lapla/serve
       - src/lapla/vla
+      - src/lapla/eval/baseline_planner.py
+      - src/lapla/eval/baselines.py
       - src/lapla/data/camera_rig.py
       - src/lapla/data/sources/metadrive.py
       - src/lapla/config/__init__.py
@@ -223,6 +226,8 @@ stages:
       - ${eval_closed.scenarios}
       - ${eval_closed.planners.lapla}
       - ${eval_closed.planners.ar_tokens}
+      - ${eval_closed.planners.constant_velocity}   # eval_open's outs
+      - ${eval_closed.planners.ego_mlp}
     params:
       - eval_closed
     outs:
@@ -235,6 +240,7 @@ stages:
     deps:
       - pipeline/eval_closed_report.py
       - src/lapla/closed_loop
+      - src/lapla/eval/baseline_planner.py
       - src/lapla/config/__init__.py
       - src/lapla/config/eval_closed.py
       - ${eval_closed.scenarios}

@@ -123,12 +123,15 @@ eval_open:                         # open-loop L2 / collision, ST-P3 and UniAD c
   blank_cameras: true              # also score the planner with black camera views: the camera-use check
   plot_frames: 6
   output: reports/eval_open
+  baselines_output: models/baselines  # both baselines as planner artifacts, for the closed-loop rows
 
 eval_closed:                       # closed loop: MetaDrive + rig, the planner through `lapla serve` (see README)
   scenarios: configs/scenarios/closed_loop_v1.yaml  # the 60 versioned scenarios
   planners:                        # row name -> planner (path or models:/ URI); the IDM expert row is added
     lapla: models/planner
     ar_tokens: models/planner_ar_tokens
+    constant_velocity: models/baselines/constant_velocity  # the floor (eval_open's baselines, exported)
+    ego_mlp: models/baselines/ego_mlp
   default: lapla                   # its aggregate is metrics.json's closed_loop
   shards: 4                        # must match dvc.yaml's eval_closed matrix (shard: 0..3)
   replan_hz: 2.0                   # drive calls per simulated second (divides 10 Hz)

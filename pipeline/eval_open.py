@@ -2,7 +2,8 @@
 and the training-free baselines on the val split.
 
 Reads `base`, `extract.output`, `eval_open`; writes reports/eval_open/{metrics.json, table.md,
-bev/*.png, mlflow_run.json}.
+bev/*.png, mlflow_run.json} and the baselines as planner artifacts for the closed loop,
+models/baselines/{constant_velocity, ego_mlp} (`eval_open.baselines_output`).
 """
 
 from __future__ import annotations
@@ -41,9 +42,14 @@ def main() -> int:
         with atomic_file(out / "table.md") as f:
             f.write(run_open.table(result))
         paths = run_open.write_figures(result["figures"], out / "bev")
+        exported = run_open.export_baselines(result, params, extract.output, base.seed)  # the closed-loop rows
+        for name, path in exported.items():
+            mlflow.log_artifacts(str(path), f"baselines/{name}")
         for path in [out / "metrics.json", out / "table.md", *paths]:
             mlflow.log_artifact(str(path))
     print((out / "table.md").read_text())
+    for name, path in exported.items():
+        print(f"eval_open: baseline planner {name} -> {path}")
     return 0
 
 

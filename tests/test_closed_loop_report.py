@@ -62,7 +62,7 @@ def test_bad_scenario_files_name_the_problem(tmp_path):
 
 def test_params_section():
     params = validate_section("eval_closed", repo_params()["eval_closed"])
-    assert params.rows() == ["lapla", "ar_tokens", "expert"] and params.default == "lapla"
+    assert params.rows() == ["lapla", "ar_tokens", "constant_velocity", "ego_mlp", "expert"] and params.default == "lapla"
     assert params.scenarios == "configs/scenarios/closed_loop_v1.yaml"
     with pytest.raises(ParamsError, match=r"eval_closed.replan_hz = 3"):
         validate_section("eval_closed", {"replan_hz": 3})

@@ -37,11 +37,17 @@ def gif_dir(root: str | Path, row: str, shard: int) -> Path:
 
 
 def row_label(row: str, params) -> str:
-    """The table's name of a row: ``IDM expert``, ``ar_tokens``, or ``LaPla <variant>``."""
+    """The table's name of a row: ``IDM expert``, ``ar_tokens``, ``LaPla <variant>``, or a baseline's
+    open-loop name (``constant velocity``, ``ego-status MLP``)."""
+    from lapla.eval.baseline_planner import KIND, LABELS
+
     if row == EXPERT:
         return "IDM expert"
-    config = Path(params.planners[row]) / "config.json"
-    variant = json.loads(config.read_text())["vla"]["variant"] if config.is_file() else row
+    path = Path(params.planners[row]) / "config.json"
+    config = json.loads(path.read_text()) if path.is_file() else {}
+    if config.get("kind") == KIND:
+        return LABELS.get(config.get("name"), row)
+    variant = config.get("vla", {}).get("variant", row)
     return "ar_tokens" if variant == "ar_tokens" else f"LaPla {variant}"
 
 
@@ -113,11 +119,12 @@ def timing_summary(timings: list[dict]) -> dict:
 def build(params, root: str | Path) -> dict:
     """The merged report: ``metrics`` (metrics.json), ``table`` (table.md text), ``rows`` (all
     per-scenario rows, for scenarios.csv)."""
-    from lapla.vla.planner import artifact_digest, resolve_planner
+    from lapla.eval.baseline_planner import resolve
+    from lapla.vla.planner import artifact_digest
 
     merged = collect(params, root)
     sset = merged["scenario_set"]
-    default_digest = artifact_digest(resolve_planner(params.planners[params.default]))
+    default_digest = artifact_digest(resolve(params.planners[params.default]))
     shard_digest = merged["rows"][params.default]["digest"]
     if shard_digest != default_digest:
         raise MergeError(f"the {params.default} shards scored planner {shard_digest}, but "
@@ -167,7 +174,8 @@ def table(result: dict, sset) -> str:
         "FC: at-fault collision (the other box touches the ego's front bumper or side); OR: the ego box leaves the",
         "drivable area; RC: route completion after the warm-up; SR: no at-fault collision and no off-road;",
         f"FPS: replans per second end to end through gRPC (replanning at {result['replan_hz']:g} Hz). The IDM",
-        "expert is MetaDrive's privileged IDM policy that produced the training data, driven directly. The paper's",
+        "expert is MetaDrive's privileged IDM policy that produced the training data, driven directly; constant",
+        "velocity (the floor) and the ego-status MLP are eval_open's baselines, served like the planners. The paper's",
         "rows are its published AlpaSim numbers (a different simulator, scenes and planner scale): not comparable",
         "one to one.",
         "",

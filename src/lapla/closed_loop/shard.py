@@ -78,9 +78,10 @@ def run_shard(params, row: str, shard: int, out_dir: str | Path, gif_dir: str | 
         drive_all(None)
     else:
         from lapla.serve.client import DriverClient, ServerProcess
-        from lapla.vla.planner import artifact_digest, resolve_planner
+        from lapla.eval.baseline_planner import resolve  # a VLA planner or a baseline artifact
+        from lapla.vla.planner import artifact_digest
 
-        planner_dir = resolve_planner(params.planners[row])
+        planner_dir = resolve(params.planners[row])
         timing["planner"], timing["planner_digest"] = str(params.planners[row]), artifact_digest(planner_dir)
         t0 = time.perf_counter()
         # the server takes ~10 s to come up (torch, the planner): import MetaDrive (~4 s) meanwhile

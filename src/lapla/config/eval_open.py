@@ -22,3 +22,6 @@ class Params(Section):
     blank_cameras: bool = True  # also score the planner with every camera view blanked (does it use them?)
     plot_frames: int = Field(6, ge=0, le=64)  # val frames drawn in the BEV figure (a fixed, spread set)
     output: str = "reports/eval_open"
+    # both baselines exported as planner artifacts (<dir>/constant_velocity, <dir>/ego_mlp: the MLP
+    # scored here) for the closed-loop rows (lapla.eval.baseline_planner); null exports none
+    baselines_output: str | None = "models/baselines"

@@ -54,9 +54,13 @@ def run(params, dataset_dir: str, seed: int) -> dict:
     predictions: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
     if "constant_velocity" in params.baselines:
         predictions["constant velocity"] = (np.stack([baselines.constant_velocity(fr, f) for fr in val]), None)
-    if "ego_mlp" in params.baselines:
+    mlp, train_frames = None, 0
+    if "ego_mlp" in params.baselines or params.baselines_output:  # exported even when not scored
         train = list(iter_frames(dataset_dir, "train"))
         mlp = baselines.fit_ego_mlp(train, f, params.ego_mlp.hidden, params.ego_mlp.steps, params.ego_mlp.lr, seed)
+        train_frames = len(train)
+        del train
+    if "ego_mlp" in params.baselines:
         predictions["ego-status MLP"] = (baselines.predict_ego_mlp(mlp, val), None)
     planner_info = {}
     if params.planner:
@@ -85,7 +89,26 @@ def run(params, dataset_dir: str, seed: int) -> dict:
                 figures.append((label, [val[i] for i in spread], [pred[i] for i in spread],
                             [cands[i] if cands is not None else None for i in spread]))
     return {"rows": rows, "by_command": commands, "figures": figures, "source": val[0].source,
-            "samples": len(val), "planner": planner_info}
+            "samples": len(val), "planner": planner_info,
+            "baselines": {"layout": layout, "ego_mlp": mlp, "train_frames": train_frames}}
+
+
+def export_baselines(result: dict, params, dataset_dir: str, seed: int) -> dict:
+    """Write ``params.baselines_output``/{constant_velocity, ego_mlp} (the MLP fitted in :func:`run`)
+    as planner artifacts for the closed loop; returns {name: path} ({} when baselines_output is null)."""
+    import json
+
+    from lapla.eval.baseline_planner import export_baselines as export
+
+    if not params.baselines_output:
+        return {}
+    b = result["baselines"]
+    manifest = Path(dataset_dir) / "manifest.json"
+    digest = json.loads(manifest.read_text()).get("dataset_digest") if manifest.is_file() else None
+    info = {"dataset_digest": digest,
+            "ego_mlp": {"fit": {"train_frames": b["train_frames"], "hidden": params.ego_mlp.hidden,
+                                "steps": params.ego_mlp.steps, "lr": params.ego_mlp.lr, "seed": seed}}}
+    return export(params.baselines_output, b["layout"], b["ego_mlp"], info)
 
 
 def write_figures(figures, directory: Path) -> list[Path]:

@@ -232,11 +232,13 @@ def version_message(planner, digest: str = "") -> common_pb2.VersionId:
 
 
 def load_planner(planner_uri: str | Path):
-    """(Planner, artifact digest) for a planner directory or a models:/ / runs:/ URI."""
-    from lapla.vla.planner import Planner, artifact_digest, resolve_planner
+    """(planner, artifact digest) for a planner directory or a models:/ / runs:/ URI; config.json's
+    ``kind: baseline`` loads an open-loop baseline (lapla.eval.baseline_planner), else the VLA Planner."""
+    from lapla.eval.baseline_planner import BaselinePlanner, is_baseline, resolve
+    from lapla.vla.planner import Planner, artifact_digest
 
-    path = resolve_planner(planner_uri)
-    return Planner.load(path), artifact_digest(path)
+    path = resolve(planner_uri)
+    return (BaselinePlanner if is_baseline(path) else Planner).load(path), artifact_digest(path)
 
 
 def serve(planner, host: str = "127.0.0.1", port: int = 6789, *, max_workers: int = 16,
