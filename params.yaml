@@ -29,13 +29,18 @@ extract:
     - {name: CAM_FRONT_RIGHT, fov_deg: 70, x: 1.3, y: -0.5, z: 1.5, yaw_deg: -55, pitch_deg: 5}
     - {name: CAM_BACK, fov_deg: 110, x: -1.0, y: 0.0, z: 1.5, yaw_deg: 180, pitch_deg: 5}
   metadrive:
-    train_maps: 12
-    val_maps: 3
+    train_maps: 30
+    val_maps: 6
     start_seed: 1000
     episode_seconds: 30
     map_blocks: 4
-    traffic_density: 0.15
+    traffic_density: 0.2
     lane_line_width: 0.15
+    recovery_share: 0.5              # DART-style recovery data: episodes with steering-noise bursts
+    noise_steer: 0.3                 # largest offset of the normalised steering
+    noise_rate_hz: 0.1               # bursts per second; frames whose future holds one are dropped
+    noise_burst_s: [0.5, 1.5]
+    workers: 2                       # processes over the maps (the output depends on this number)
   nuscenes:
     dataroot: null                 # a local nuScenes root; set with source: nuscenes
     version: v1.0-trainval
@@ -89,8 +94,10 @@ vla:                               # the LaPla VLA fine-tuning (finetune stage);
   data: data/extract
   checkpoints: models/finetune     # persist: last.ckpt resumes a killed run when the config hash matches
   output: models/planner
-  candidates: 20                   # N
-  deterministic: false             # N = 1, zero perturbation
+  candidates: 20                   # N (with deterministic: false)
+  deterministic: true              # N = 1, zero perturbation: the paper's closed-loop deployment
+  tune: full                       # full (the embedded random backbone) | lora (the paper's recipe, a real checkpoint)
+  route_tokens: 8                  # beyond the paper: route points 5..40 m ahead as tokens; 0 = command only
   select: score                    # score (learned selector) | medoid | mean | first: the candidate Planner.plan returns
   smooth_l1_beta: 0.5
   vqa_weight: 0.1                  # lambda
@@ -111,7 +118,8 @@ vla:                               # the LaPla VLA fine-tuning (finetune stage);
     steps: 240
     batch_size: 8
     lr: 0.005
-    lora_lr: 0.002
+    lora_lr: 0.002                 # tune: lora
+    backbone_lr: 0.001             # tune: full
     num_workers: 0
     deterministic: true
     threads: 1                     # torch threads, fixed (results do not depend on OMP_NUM_THREADS); 1 is fastest for these tiny batches

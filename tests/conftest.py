@@ -122,6 +122,8 @@ class FrameFactory:
             drivable_valid=bool(rng.random() < 0.5),
             vqa=[(f"question {i}?", f"answer {rng.integers(100)}.") for i in range(int(rng.integers(1, 4)))],
         )
+        frame.route = (np.c_[5.0 * np.arange(1, 13), np.cumsum(rng.normal(0, 0.5, 12))]).astype(np.float32)
+        frame.route_valid = bool(rng.random() < 0.8)
         for key, value in changes.items():
             setattr(frame, key, value)
         return frame
@@ -137,13 +139,13 @@ def assert_frames_equal(a, b) -> None:
     assert a.sample_id == b.sample_id and a.source == b.source and a.scene_id == b.scene_id
     assert a.split == b.split and a.timestamp_us == b.timestamp_us
     assert a.images == b.images
-    for name in ("ego_history", "history_valid", "ego_future", "future_valid", "occupancy", "drivable"):
+    for name in ("ego_history", "history_valid", "ego_future", "future_valid", "occupancy", "drivable", "route"):
         x, y = getattr(a, name), getattr(b, name)
         assert x.shape == y.shape, name
         np.testing.assert_array_equal(x, y, err_msg=name)
     assert np.float32(a.speed) == np.float32(b.speed)
     assert np.float32(a.acceleration) == np.float32(b.acceleration)
-    assert a.command == b.command and a.drivable_valid == b.drivable_valid
+    assert a.command == b.command and a.drivable_valid == b.drivable_valid and a.route_valid == b.route_valid
     assert len(a.agents) == len(b.agents)
     for x, y in zip(a.agents, b.agents):
         assert x.shape == y.shape

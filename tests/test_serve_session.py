@@ -16,7 +16,7 @@ from lapla.data.bev import to_ego_frame, wrap_angle
 from lapla.data.images import encode_png
 from lapla.serve.session import (CameraInfo, DriveSession, InvalidRequest, LimitExceeded, SessionExists,
                                  SessionRegistry, SessionSettings, UnknownSession, cameras_from_layout,
-                                 command_from_route, quat_from_yaw, resample_plan, yaw_from_quat)
+                                 quat_from_yaw, resample_plan, yaw_from_quat)
 
 DT_US = 500_000
 T0 = 10_000_000
@@ -165,31 +165,21 @@ def test_output_rate_resamples_the_plan(planner):
     np.testing.assert_array_equal(t, 0.5 * np.arange(1, 7))
 
 
-@pytest.mark.parametrize("waypoints, expected", [
-    ([(5.0, 2.0, 0.0)], "straight"),  # exactly 5 m away (counts) and exactly +2 m (not left)
-    ([(5.0, 2.001, 0.0)], "left"),
-    ([(5.0, -2.0, 0.0)], "straight"),
-    ([(5.0, -2.001, 0.0)], "right"),
-    ([(4.99, 0.0, 0.0), (3.0, 4.0, 0.0)], "left"),  # the first at >= 5 m (hypot 5) decides
-    ([(1.0, -3.0, 0.0), (10.0, 0.0, 0.0), (20.0, 10.0, 0.0)], "straight"),
-    ([(4.0, 2.9, 0.0)], None),  # nothing 5 m away
-])
-def test_command_from_route_boundaries(waypoints, expected):
-    assert command_from_route(np.asarray(waypoints)) == expected
-
-
 def test_session_command_follows_the_route(planner):
     s = DriveSession("s", planner)
     assert s.command == "straight"
     s.set_route([(3, 0, 0), (8, -6, 0)], T0)
-    assert s.command == "right"
-    s.set_route([(2, 0, 0)], T0 + 1)  # no waypoint 5 m away: the previous command stays
-    assert s.command == "right"
+    assert s.command == "right" and s.route_valid
+    right = s.route_points.copy()
+    s.set_route([(-2, 0, 0)], T0 + 1)  # one waypoint, behind: no route, the previous command and route stay
+    assert s.command == "right" and s.route_valid and np.array_equal(s.route_points, right)
     s.set_route(np.zeros((0, 3)), T0 + 2)
     assert s.command == "right"
     s.set_route([(6, 3, 0)], T0 + 3)
     feed(s, [T0, T0 + DT_US])
     assert s.drive(T0 + DT_US).command == "left" and planner.observations[-1]["command"] == "left"
+    obs = planner.observations[-1]
+    assert obs["route_valid"] and obs["route"][0, 1] > 0 and obs["route"].shape == (12, 2)
     with pytest.raises(InvalidRequest, match="out-of-order route"):
         s.set_route([(6, 3, 0)], T0)
 

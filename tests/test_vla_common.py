@@ -6,7 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-TINY_VLA = {
+TINY_VLA = {  # the paper's training recipe (LoRA, Best-of-N); the defaults' (full, N = 1) are tested beside it
+    "tune": "lora",
+    "deterministic": False,
     "candidates": 4,
     "vqa_max_tokens": 24,
     "backbone": {"hidden_size": 32, "intermediate_size": 64, "num_layers": 2, "num_heads": 2, "text_vocab_size": 300,
@@ -68,6 +70,8 @@ def random_batch(layout, n_visual_per_view: int, vocab_ids, b: int = 2, seed: in
         "command": torch.tensor(g.integers(0, 3, b)),
         "future": torch.tensor(g.normal(size=(b, layout.future_steps, 3)), dtype=torch.float32),
         "future_valid": torch.ones(b, layout.future_steps, dtype=torch.bool),
+        "route": torch.tensor(np.c_[5.0 * np.arange(1, 13), g.normal(0, 1, 12)], dtype=torch.float32)[None].repeat(b, 1, 1),
+        "route_valid": torch.ones(b, dtype=torch.bool),
     }
 
 

@@ -37,8 +37,8 @@ def env(tmp_path_factory):
                 bdir=bdir, prior=prior, model=model, module=module, batch=batch, enc=enc)
 
 
-EXPECTED_TRAINABLE = ("lora_A", "lora_B", "queries", "phi_hist.", "phi_fut.", "perturb.bases", "perturb.scales",
-                      "phi_score.")
+EXPECTED_TRAINABLE = ("lora_A", "lora_B", "queries", "phi_hist.", "phi_route.", "phi_fut.", "perturb.bases",
+                      "perturb.scales", "phi_score.")
 
 
 def test_exact_trainable_set_gets_gradients(env):

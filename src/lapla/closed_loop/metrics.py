@@ -27,9 +27,10 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon
 
+from lapla.data.route import ROUTE_SEARCH_AHEAD_M, ROUTE_SEARCH_BACK_M, Route  # noqa: F401 (the route's one home)
+
 DRIVABLE_TOLERANCE_M = 0.1
 ROUTE_CORRIDOR_M = 6.0
-ROUTE_SEARCH_BACK_M, ROUTE_SEARCH_AHEAD_M = 2.0, 25.0
 SAVGOL_WINDOW = 5  # 0.5 s at 10 Hz
 FINISH_TOLERANCE_M = 0.5  # the route counts as finished this close to its end
 
@@ -83,38 +84,6 @@ class Drivable:
 
     def off_road(self, x, y, yaw, length, width) -> bool:
         return not self.area.contains(box_polygon(x, y, yaw, length, width))
-
-
-class Route:
-    """A route polyline (N, 2) with its arc length; :meth:`project` tracks progress along it."""
-
-    def __init__(self, points: np.ndarray):
-        pts = np.asarray(points, np.float64).reshape(-1, 2)
-        keep = np.r_[True, np.hypot(*np.diff(pts, axis=0).T) > 1e-6]
-        self.points = pts[keep]
-        if len(self.points) < 2:
-            raise ValueError("a route needs at least two distinct points")
-        seg = np.diff(self.points, axis=0)
-        self._seg, self._len = seg, np.hypot(seg[:, 0], seg[:, 1])
-        self.s = np.r_[0.0, np.cumsum(self._len)]
-        self.length = float(self.s[-1])
-
-    def project(self, xy, s_prev: float) -> tuple[float, float]:
-        """(arc length, distance) of the closest route point to ``xy`` among the segments within
-        [s_prev - ROUTE_SEARCH_BACK_M, s_prev + ROUTE_SEARCH_AHEAD_M]."""
-        lo = max(0, int(np.searchsorted(self.s, s_prev - ROUTE_SEARCH_BACK_M)) - 1)
-        hi = min(len(self._seg), int(np.searchsorted(self.s, s_prev + ROUTE_SEARCH_AHEAD_M)) + 1)
-        a, seg, ln = self.points[lo:hi], self._seg[lo:hi], self._len[lo:hi]
-        t = np.clip(np.einsum("ij,ij->i", np.asarray(xy) - a, seg) / ln**2, 0.0, 1.0)
-        closest = a + t[:, None] * seg
-        d = np.hypot(*(closest - np.asarray(xy)).T)
-        i = int(np.argmin(d))
-        return float(self.s[lo + i] + t[i] * ln[i]), float(d[i])
-
-    def ahead(self, s: float, distances: np.ndarray) -> np.ndarray:
-        """Route points (K, 2) at arc lengths ``s + distances`` (clamped to the route)."""
-        q = np.clip(s + np.asarray(distances, np.float64), 0.0, self.length)
-        return np.c_[np.interp(q, self.s, self.points[:, 0]), np.interp(q, self.s, self.points[:, 1])]
 
 
 def wrap(angle):

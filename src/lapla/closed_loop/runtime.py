@@ -36,17 +36,14 @@ import numpy as np
 
 from lapla.closed_loop import metrics
 from lapla.closed_loop.controller import Controller, Gains
+from lapla.data.route import HARNESS_AHEAD_M, route_waypoints
 
 SIM_HZ = 10
 SIM_DT = 1.0 / SIM_HZ
 AGENT_RANGE_M = 75.0  # traffic further away is neither drawn nor scored
-# Route waypoints sent to the server: arc lengths ahead of the ego's projection onto the route,
-# shifted sideways so that the route passes through the ego (its lane, not the route's lane). The
-# server derives the command from the first waypoint >= 5 m away (|y| > 2 m: left / right).
-# Starting 50 m ahead reproduces MetaDrive's navigation command (the training data's) at 79 % of
-# the expert's 2 Hz steps on 10 maps of the pool, against 38 % for waypoints from 0 m every 5 m.
-ROUTE_AHEAD_M = tuple(float(d) for d in range(50, 151, 10))
-
+# Route waypoints sent to the server: lapla.data.route.route_waypoints (the function that labelled
+# the training frames): every 5 m from 5 to 150 m along the route, shifted through the ego.
+ROUTE_AHEAD_M = HARNESS_AHEAD_M
 
 @dataclass(frozen=True)
 class RuntimeSettings:
@@ -110,18 +107,9 @@ def make_env(scenario, steps: int):
 
 
 def route_polyline(env, spacing: float = 1.0) -> np.ndarray:
-    """World (N, 2) points along the navigation route: per road of the route, the lane with the
-    ego's start lane index (clipped to the road's lane count), sampled every ``spacing`` metres."""
-    nav = env.agent.navigation
-    graph = env.current_map.road_network.graph
-    index = env.agent.lane_index[2]
-    pts = []
-    for a, b in zip(nav.checkpoints[:-1], nav.checkpoints[1:]):
-        lanes = graph[a][b]
-        lane = lanes[min(index, len(lanes) - 1)]
-        s = np.linspace(0.0, lane.length, max(2, int(lane.length / spacing) + 1))
-        pts.extend(lane.position(si, 0.0) for si in s)
-    return np.asarray(pts, np.float64)[:, :2]
+    from lapla.data.sources.metadrive import route_polyline as polyline
+
+    return polyline(env, spacing)
 
 
 def traffic_boxes(env) -> np.ndarray:
@@ -251,9 +239,8 @@ def run_scenario(scenario, settings: RuntimeSettings, link: PlannerLink | None =
                                        linear_acceleration=((speed - prev_speed) * SIM_HZ, speed * yaw_rate, 0.0),
                                        angular_velocity=(0.0, 0.0, yaw_rate))
                     last_sent = k
-                    waypoints = _to_rig(route.ahead(s_prev, (0.0, *settings.route_ahead_m)), (x, y, yaw))
-                    waypoints[:, 1] -= waypoints[0, 1]  # through the ego
-                    c.submit_route(uuid, waypoints_rig=waypoints[1:], timestamp_us=t_us)
+                    waypoints = route_waypoints(route, s_prev, (x, y, yaw), settings.route_ahead_m)
+                    c.submit_route(uuid, waypoints_rig=waypoints, timestamp_us=t_us)
                     r = c.drive(uuid, time_now_us=t_us, time_query_us=t_us)
                     e2e = pending_s + time.perf_counter() - tc
                     pending_s = 0.0
@@ -289,9 +276,3 @@ def run_scenario(scenario, settings: RuntimeSettings, link: PlannerLink | None =
     summary["drives"] = len(timing["drive_s"])
     return Rollout(scenario.id, summary, steps, timing, frames)
 
-
-def _to_rig(points_world: np.ndarray, pose) -> np.ndarray:
-    x, y, yaw = pose
-    c, s = np.cos(yaw), np.sin(yaw)
-    dx, dy = points_world[:, 0] - x, points_world[:, 1] - y
-    return np.c_[c * dx + s * dy, -s * dx + c * dy, np.zeros(len(points_world))]

@@ -42,6 +42,14 @@ class MetaDriveParams(Section):
     map_blocks: int = Field(4, ge=1, le=12)
     traffic_density: float = Field(0.15, ge=0, le=1)
     lane_line_width: float = Field(0.15, gt=0, le=1)
+    # recovery data (DART-style): in this share of the episodes (chosen by map seed) the expert's
+    # steering gets bursts of a constant offset; frames whose future holds a burst are dropped, so
+    # the labels are the expert's corrections from the displaced states
+    recovery_share: float = Field(0.0, ge=0, le=1)
+    noise_steer: float = Field(0.3, ge=0, le=1)  # the largest offset, of the normalised steering [-1, 1]
+    noise_rate_hz: float = Field(0.1, ge=0, le=10)  # bursts started per second (outside a burst)
+    noise_burst_s: tuple[float, float] = (0.5, 1.5)  # a burst's duration, uniform in this range
+    workers: int = Field(1, ge=1, le=64)  # processes over the maps (merged in map order: same output)
 
 
 class NuScenesParams(Section):

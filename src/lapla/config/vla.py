@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from lapla.config import KeyValueError, NonNegInt, PosInt, Section
+from lapla.data.route import ROUTE_POINTS
 
 VARIANTS = ("M3", "M3_no_vqa", "M2", "M1", "ar_tokens")
 # LoRA on the language model's attention projections only (a plain q/k/v/o list would also hit
@@ -56,7 +57,8 @@ class TrainParams(Section):
     steps: PosInt = 240
     batch_size: int = Field(8, ge=1, le=4096)
     lr: float = Field(5e-3, gt=0, le=1)  # heads, queries, perturbations
-    lora_lr: float = Field(2e-3, gt=0, le=1)
+    lora_lr: float = Field(2e-3, gt=0, le=1)  # vla.tune = lora: the adapters
+    backbone_lr: float = Field(1e-3, gt=0, le=1)  # vla.tune = full: the language model's weights
     weight_decay: float = Field(0.0, ge=0, le=1)
     warmup_steps: NonNegInt = 20
     num_workers: NonNegInt = 0
@@ -76,7 +78,11 @@ class Params(Section):
     checkpoints: str = "models/finetune"  # a DVC persist out: `last.ckpt` resumes a killed run
     output: str = "models/planner"
     candidates: int = Field(20, ge=1, le=1024)  # N
-    deterministic: bool = False  # N = 1, zero perturbation
+    deterministic: bool = True  # N = 1, zero perturbation: the paper's closed-loop deployment
+    tune: Literal["full", "lora"] = "full"  # the backbone: LoRA (the paper's recipe, for a real checkpoint) or all
+    # of the language model (the embedded random backbone: frozen random weights cannot route the conditioning)
+    route_tokens: int = Field(8, ge=0, le=ROUTE_POINTS)  # beyond the paper: route points 5, 10, .. m ahead as
+    # tokens (lapla.data.route); 0 = the paper's navigation command only
     select: Literal["score", "medoid", "mean", "first"] = "score"  # which candidate `plan` returns
     smooth_l1_beta: float = Field(0.5, gt=0, le=10)
     vqa_weight: float = Field(0.1, ge=0, le=100)  # lambda

@@ -31,9 +31,14 @@ occupancy          binary                                     packbits of bool (
 drivable           binary                                     packbits of bool (G, G) at step 0
 drivable_valid     bool                                       false when the source has no map
 vqa                list<struct<question, answer: string>>     templated question/answer pairs
+route              fixed_size_list<float32, R*2>              the route ahead, R points every 5 m
+                                                              from 5 m (lapla.data.route), ego frame
+route_valid        bool                                       false when the source has no route
 =================  =========================================  =====================================
 
-H = ``history_frames`` camera frames before the current one, C = number of cameras, P =
+The command and the route are computed by :mod:`lapla.data.route` from the route waypoints a
+simulator submits, the same functions `lapla serve` applies (nuScenes: its official command from
+the future, no route). H = ``history_frames`` camera frames before the current one, C = number of cameras, P =
 ``history_steps``, F = ``future_steps``, all spaced ``dt`` seconds apart (0.5 s = 2 Hz by default,
 as nuScenes keyframes). G = 200 cells of 0.5 m covering [-50, 50) m.
 
@@ -53,7 +58,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyarrow as pa
 
-SCHEMA_VERSION = 1
+from lapla.data.route import ROUTE_POINTS
+
+SCHEMA_VERSION = 2  # 2: the route columns
 GRID_SIZE = 200
 GRID_RESOLUTION = 0.5
 AGENT_FIELDS = ("x", "y", "heading", "length", "width", "vx", "vy", "category")
@@ -125,6 +132,8 @@ class Layout:
             ("drivable", pa.binary()),
             ("drivable_valid", pa.bool_()),
             ("vqa", pa.list_(pa.struct([("question", pa.string()), ("answer", pa.string())]))),
+            ("route", pa.list_(pa.float32(), ROUTE_POINTS * 2)),
+            ("route_valid", pa.bool_()),
         ]
         return pa.schema(fields, metadata={"lapla": self.to_json()})
 
@@ -151,6 +160,8 @@ class Frame:
     drivable: np.ndarray  # (G, G) bool
     drivable_valid: bool
     vqa: list[tuple[str, str]]
+    route: np.ndarray = field(default_factory=lambda: np.zeros((ROUTE_POINTS, 2), np.float32))  # (R, 2)
+    route_valid: bool = False
 
     def to_row(self, layout: Layout) -> dict:
         """Encode for Arrow, checking every shape against the layout."""
@@ -168,6 +179,7 @@ class Frame:
                                  f"(K, {len(AGENT_FIELDS)}) boxes {AGENT_FIELDS}")
         _check(self, "occupancy", self.occupancy.shape, (f, 2, g, g))
         _check(self, "drivable", self.drivable.shape, (g, g))
+        _check(self, "route", np.shape(self.route), (ROUTE_POINTS, 2))
         if self.split not in ("train", "val"):
             raise ValueError(f"{self.sample_id}: split must be 'train' or 'val', got {self.split!r}")
         if self.command not in (0, 1, 2):
@@ -191,6 +203,8 @@ class Frame:
             "drivable": np.packbits(np.asarray(self.drivable, bool).ravel()).tobytes(),
             "drivable_valid": bool(self.drivable_valid),
             "vqa": [{"question": q, "answer": a} for q, a in self.vqa],
+            "route": np.asarray(self.route, np.float32).ravel().tolist(),
+            "route_valid": bool(self.route_valid),
         }
 
     @classmethod
@@ -217,6 +231,8 @@ class Frame:
             drivable=np.unpackbits(drv_bits, count=g * g).astype(bool).reshape(g, g),
             drivable_valid=row["drivable_valid"],
             vqa=[(qa["question"], qa["answer"]) for qa in row["vqa"]],
+            route=np.asarray(row["route"], np.float32).reshape(ROUTE_POINTS, 2),
+            route_valid=bool(row["route_valid"]),
         )
 
 

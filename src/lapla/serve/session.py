@@ -17,9 +17,10 @@ Observation, for a drive at ``time_now_us`` (dt = the planner's ``layout.dt``, 0
   pose)``), linearly interpolated (heading unwrapped) from the submitted poses and transformed
   into the ego frame at ``t_cur`` (the last row is (0, 0, 0)); poses before the first submitted
   one are marked invalid;
-* command: from the latest route, the first waypoint at least 5 m away: lateral y > +2 m left,
-  y < -2 m right, else straight (a route with no such waypoint keeps the previous command;
-  "straight" before any route).
+* command and route points: from the latest route, by :func:`lapla.data.route.command_from_route`
+  and :func:`lapla.data.route.route_points`, the functions that labelled the training frames
+  (a route with fewer than two finite waypoints keeps the previous command and route; "straight"
+  and no route before any route: ``route_valid`` false).
 
 The plan (T poses at dt spacing in the ego frame) comes back as local-frame poses: first the
 current ego pose at ``time_now_us``, then the waypoints at ``time_now_us + j / output_rate_hz``
@@ -41,10 +42,9 @@ import numpy as np
 
 from lapla.data.bev import to_ego_frame, wrap_angle
 from lapla.data.images import decode_image
+from lapla.data.route import command_from_route, route_points  # noqa: F401 (re-exported)
 from lapla.data.schema import COMMANDS
 
-LOOKAHEAD_M = 5.0  # the route waypoint that sets the command is the first one this far away
-LATERAL_M = 2.0  # |lateral offset| beyond which the command is left/right
 
 
 class SessionError(ValueError):
@@ -81,18 +81,6 @@ def yaw_from_quat(w: float, x: float, y: float, z: float) -> float:
 def quat_from_yaw(yaw: float) -> tuple[float, float, float, float]:
     """(w, x, y, z) of a rotation by ``yaw`` about +z."""
     return math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)
-
-
-def command_from_route(waypoints_rig, lookahead_m: float = LOOKAHEAD_M, lateral_m: float = LATERAL_M) -> str | None:
-    """The command of a route ((K, 2 or 3) waypoints in the rig frame): the first waypoint with
-    ``hypot(x, y) >= lookahead_m`` decides: ``y > lateral_m`` left, ``y < -lateral_m`` right, else
-    straight. None when no waypoint is that far away."""
-    wp = np.atleast_2d(np.asarray(waypoints_rig, np.float64))
-    far = np.flatnonzero(np.hypot(wp[:, 0], wp[:, 1]) >= lookahead_m)
-    if len(far) == 0:
-        return None
-    lateral = wp[far[0], 1]
-    return "left" if lateral > lateral_m else "right" if lateral < -lateral_m else "straight"
 
 
 def ego_to_local(poses_ego: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
@@ -257,6 +245,7 @@ class DriveSession:
         self.route: np.ndarray | None = None
         self.route_time_us: int | None = None
         self.command = "straight"
+        self.route_points, self.route_valid = route_points(np.zeros((0, 2)))
         self.ground_truth: tuple[int, np.ndarray] | None = None
         self.last_drive_us: int | None = None
         self.drives = 0
@@ -350,9 +339,10 @@ class DriveSession:
                 raise InvalidRequest(f"out-of-order route: timestamp {timestamp_us} is before the previous "
                                      f"route's {self.route_time_us}")
             self.route, self.route_time_us = wp, int(timestamp_us)
-            command = command_from_route(wp) if len(wp) else None
+            command = command_from_route(wp)
             if command is not None:
                 self.command = command
+                self.route_points, self.route_valid = route_points(wp)
 
     def set_ground_truth(self, trajectory_rig: np.ndarray, timestamp_us: int) -> None:
         """The recording's ground-truth trajectory (rig frame), kept for debugging; the planner never
@@ -413,7 +403,7 @@ class DriveSession:
                 return None, reason, {}
             hist, valid, current, t_cur = ego
             obs = {"images": images, "ego_history": hist, "history_valid": valid, "command": self.command,
-                   "speed": self._speed}
+                   "route": self.route_points, "route_valid": self.route_valid, "speed": self._speed}
             return obs, "", {"current": current, "t_cur_us": t_cur, "frame_times_us": times}
 
     def drive(self, time_now_us: int, time_query_us: int | None = None) -> DrivePlan:

@@ -225,10 +225,7 @@ class ARTokensModel(LaPlaModel):
         self.register_buffer("codebook", torch.as_tensor(np.asarray(codebook, np.float32)), persistent=False)
         self.action_ids = install_action_vocabulary(self.emu, tokenizer, len(codebook), params.backbone.seed + 3)
         self.base_vocab = self.action_ids[0]
-        table, mask = instruction_table(tokenizer, params.instruction, future_steps * dt)
-        self.register_buffer("instr_table", table, persistent=False)
-        self.register_buffer("instr_mask", mask, persistent=False)
-        self.seq = SequenceLayout(n_visual, history_steps, table.shape[1], future_steps, params.vqa_max_tokens)
+        self.build_conditioning(tokenizer, params, d, n_visual, history_steps, future_steps, dt)
 
     @property
     def K(self) -> int:
@@ -236,17 +233,12 @@ class ARTokensModel(LaPlaModel):
 
     # ------------------------------------------------------------------ pieces
     def context(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Embeddings and mask of [V, A, N] (B, query_start, d), and per sample the position of
-        the last real instruction token (the one that predicts a_0)."""
-        vis = self.embed(batch["visual_ids"])
-        b = vis.shape[0]
-        hist = self.phi_hist(self.history_latents(batch["hist_feat"])).to(vis.dtype)
-        cmd = batch["command"].long()
-        instr = self.embed(self.instr_table[cmd])
-        imask = self.instr_mask[cmd]
-        ones = torch.ones(b, vis.shape[1] + hist.shape[1], dtype=torch.long, device=vis.device)
-        last = vis.shape[1] + hist.shape[1] + imask.sum(1) - 1
-        return torch.cat([vis, hist, instr], dim=1), torch.cat([ones, imask], dim=1), last
+        """LaPla's conditioning [V, A, R, N] (B, query_start, d) and mask, and per sample the
+        position of the last real instruction token (the one that predicts a_0)."""
+        emb, mask = LaPlaModel.context(self, batch)
+        n_instr = self.instr_mask.shape[1]
+        last = emb.shape[1] - n_instr + self.instr_mask[batch["command"].long()].sum(1) - 1
+        return emb, mask, last
 
     def action_targets(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """Codebook indices (B, T) of the ground-truth future and the validity of each step."""

@@ -17,12 +17,13 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from lapla.data.images import decode_image
+from lapla.data.route import ROUTE_POINTS
 from lapla.data.shards import iter_frames
 from lapla.vla.backbone import to_pixels, visual_token_ids
 from lapla.vla.sequence import IGNORE, history_features, vqa_tokens
 
 COLUMNS = ["sample_id", "images", "ego_history", "history_valid", "ego_future", "future_valid", "command", "vqa",
-           "speed"]
+           "speed", "route", "route_valid"]
 
 
 @dataclass
@@ -34,6 +35,8 @@ class Encoded:
     future_valid: torch.Tensor  # (M, T) bool
     command: torch.Tensor  # (M,)
     vqa: list[list[tuple[str, str]]]
+    route: torch.Tensor  # (M, ROUTE_POINTS, 2) ego frame
+    route_valid: torch.Tensor  # (M,) bool
 
     def __len__(self):
         return len(self.sample_id)
@@ -74,6 +77,9 @@ def encode_rows(rows: list[dict], backbone, image_size: int, history_steps: int,
         future_valid=torch.tensor(np.stack([np.asarray(r["future_valid"], bool) for r in rows])),
         command=torch.tensor([int(r["command"]) for r in rows], dtype=torch.long),
         vqa=[[(qa["question"], qa["answer"]) for qa in r["vqa"]] for r in rows],
+        route=torch.tensor(np.stack([np.asarray(r["route"], np.float32).reshape(ROUTE_POINTS, 2) for r in rows])
+                           if rows else np.zeros((0, ROUTE_POINTS, 2), np.float32)),
+        route_valid=torch.tensor([bool(r["route_valid"]) for r in rows], dtype=torch.bool),
     )
 
 
@@ -121,7 +127,8 @@ class VLADataset(Dataset):
         epoch, i = divmod(int(key), n)
         e = self.enc
         item = {"visual_ids": e.visual_ids[i], "hist_feat": e.hist_feat[i], "future": e.future[i],
-                "future_valid": e.future_valid[i], "command": e.command[i], "index": i}
+                "future_valid": e.future_valid[i], "command": e.command[i], "route": e.route[i],
+                "route_valid": e.route_valid[i], "index": i}
         if self.with_vqa:
             pairs = e.vqa[i]
             rng = np.random.default_rng([self.seed, epoch, i])
@@ -134,7 +141,8 @@ class VLADataset(Dataset):
 def make_collate(pad_id: int):
     def collate(items: list[dict]) -> dict:
         out = {k: torch.stack([it[k] for it in items]) for k in ("visual_ids", "hist_feat", "future",
-                                                                   "future_valid", "command")}
+                                                                   "future_valid", "command", "route",
+                                                                   "route_valid")}
         out["index"] = torch.tensor([it["index"] for it in items])
         if "vqa_ids" in items[0]:
             n = max(len(it["vqa_ids"]) for it in items)

@@ -1,8 +1,9 @@
-"""The LaPla VLA: one causal forward pass over X = [V, A, N, P, (Q)] on an Emu3 backbone.
+"""The LaPla VLA: one causal forward pass over X = [V, A, R, N, P, (Q)] on an Emu3 backbone.
 
-Trainable, and nothing else: the LoRA adapters (peft, on the language model's attention
-projections, selected by a regex so the image tokenizer's attention is left alone), the action
-queries P, phi_hist, phi_fut, the perturbation bases/scales and (N > 1) the selector phi_score,
+Trainable, and nothing else: the tuned backbone (``vla.tune``: the LoRA adapters, peft, on the
+language model's attention projections, selected by a regex so the image tokenizer's attention is
+left alone; or every weight of the language model), the action queries P, phi_hist, phi_route
+(``vla.route_tokens`` > 0, beyond the paper), phi_fut, the perturbation bases/scales and (N > 1) the selector phi_score,
 which learns from detached query states which candidate Best-of-N training picks, so the
 deterministic plan is the candidate the scene calls for. Variants: ``M3`` (frozen prior
 decoder), ``M3_no_vqa`` (same, no VQA suffix), ``M2`` (a trainable copy of the prior decoder,
@@ -25,10 +26,19 @@ from lapla.vla.sequence import SequenceLayout, instruction_table
 M1_FEATURE_SCALE = (5.0, 5.0, 1.0)
 
 
+ROUTE_SCALE_M = 20.0  # route points are fed to phi_route in units of this
+
+
 def adapt_backbone(backbone, params):
-    """Freeze every backbone weight, then inject the (trainable) LoRA adapters of ``vla.lora``."""
+    """Freeze every backbone weight, then make the tuned part trainable: ``vla.tune = lora`` injects
+    the LoRA adapters of ``vla.lora`` (the paper's recipe); ``full`` trains every weight of the
+    language model (embeddings, layers, LM head); the image tokenizer stays frozen either way."""
     for p in backbone.parameters():
         p.requires_grad_(False)
+    if params.tune == "full":
+        for p in [*backbone.model.text_model.parameters(), *backbone.lm_head.parameters()]:
+            p.requires_grad_(True)
+        return backbone
     lora = LoraConfig(r=params.lora.r, lora_alpha=params.lora.alpha, lora_dropout=params.lora.dropout,
                       target_modules=params.lora.target_modules, bias="none")
     return inject_adapter_in_model(lora, backbone)
@@ -65,10 +75,19 @@ class LaPlaModel(nn.Module):
                 self.decoder = copy.deepcopy(prior.f_dec)
                 for p in self.decoder.parameters():
                     p.requires_grad_(True)
+        self.build_conditioning(tokenizer, params, d, n_visual, history_steps, future_steps, dt)
+
+    def build_conditioning(self, tokenizer, params, d: int, n_visual: int, history_steps: int, future_steps: int,
+                           dt: float) -> None:
+        """The instruction table and (``vla.route_tokens`` > 0) phi_route; the sequence layout."""
         table, mask = instruction_table(tokenizer, params.instruction, future_steps * dt)
         self.register_buffer("instr_table", table, persistent=False)
         self.register_buffer("instr_mask", mask, persistent=False)
-        self.seq = SequenceLayout(n_visual, history_steps, table.shape[1], future_steps, params.vqa_max_tokens)
+        self.R = params.route_tokens
+        if self.R:
+            self.phi_route = MLP(2, d * params.hidden_mult, d)
+        self.seq = SequenceLayout(n_visual, history_steps, table.shape[1], future_steps, params.vqa_max_tokens,
+                                  self.R)
 
     # ------------------------------------------------------------------ pieces
     @property
@@ -97,17 +116,31 @@ class LaPlaModel(nn.Module):
             feats = self.prior.decode(z)
         return waypoints(feats)
 
-    def prefix_embeddings(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    def context(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Embeddings and mask of the conditioning [V, A, R, N]: visual tokens, phi_hist of the
+        history latents, phi_route of the route points (masked out where the route is invalid),
+        the navigation instruction."""
         vis = self.embed(batch["visual_ids"])
         b = vis.shape[0]
         hist = self.phi_hist(self.history_latents(batch["hist_feat"])).to(vis.dtype)
         cmd = batch["command"].long()
-        instr = self.embed(self.instr_table[cmd])
-        q = self.queries[None].expand(b, -1, -1).to(vis.dtype)
         ones = lambda n: torch.ones(b, n, dtype=torch.long, device=vis.device)  # noqa: E731
-        emb = torch.cat([vis, hist, instr, q], dim=1)
-        mask = torch.cat([ones(vis.shape[1]), ones(hist.shape[1]), self.instr_mask[cmd], ones(q.shape[1])], dim=1)
-        return emb, mask
+        parts, masks = [vis, hist], [ones(vis.shape[1]), ones(hist.shape[1])]
+        if self.R:
+            route = batch["route"][:, : self.R].to(self.phi_route.net[0].weight.dtype) / ROUTE_SCALE_M
+            parts.append(self.phi_route(route).to(vis.dtype))
+            masks.append(batch["route_valid"].long()[:, None].expand(-1, self.R))
+        parts.append(self.embed(self.instr_table[cmd]))
+        masks.append(self.instr_mask[cmd])
+        return torch.cat(parts, dim=1), torch.cat(masks, dim=1)
+
+    def prefix_embeddings(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """[V, A, R, N, P]: the conditioning, then the T action queries."""
+        emb, mask = self.context(batch)
+        b = emb.shape[0]
+        q = self.queries[None].expand(b, -1, -1).to(emb.dtype)
+        return torch.cat([emb, q], dim=1), torch.cat([mask, torch.ones(b, self.T, dtype=mask.dtype, device=mask.device)],
+                                                    dim=1)
 
     # ------------------------------------------------------------------ forward
     def forward(self, batch: dict, with_vqa: bool = False) -> dict:

@@ -102,9 +102,13 @@ class VLAModule(L.LightningModule):
 
     def configure_optimizers(self):
         t = self.params.train
-        lora = [p for n, p in self.model.named_parameters() if p.requires_grad and "lora_" in n]
-        rest = [p for n, p in self.model.named_parameters() if p.requires_grad and "lora_" not in n]
-        groups = [g for g in ({"params": lora, "lr": t.lora_lr}, {"params": rest, "lr": t.lr}) if g["params"]]
+        # the tuned backbone weights (LoRA adapters, or the language model's own weights) get the
+        # backbone rate; the new parts (heads, queries, ar_tokens' new token rows) get train.lr
+        is_tuned = lambda n: n.startswith("emu.") and "new_rows" not in n  # noqa: E731
+        tuned = [p for n, p in self.model.named_parameters() if p.requires_grad and is_tuned(n)]
+        rest = [p for n, p in self.model.named_parameters() if p.requires_grad and not is_tuned(n)]
+        backbone_lr = t.lora_lr if self.params.tune == "lora" else t.backbone_lr
+        groups = [g for g in ({"params": tuned, "lr": backbone_lr}, {"params": rest, "lr": t.lr}) if g["params"]]
         opt = torch.optim.AdamW(groups, weight_decay=t.weight_decay)
         total, warm = t.steps, t.warmup_steps
 
@@ -357,7 +361,7 @@ def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(
         fit_train_codebook(train_enc, params.kdisk_size, seed)
     model, module = build_module(params, layout, backbone, tok, prior, train_enc.visual_ids.shape[1], seed, config)
     counts = model.parameter_counts()
-    log(f"finetune: {params.variant}: backbone {counts['backbone']:,} parameters (frozen), trainable "
+    log(f"finetune: {params.variant}: backbone {counts['backbone']:,} parameters (tune: {params.tune}), trainable "
         f"{counts['trainable']:,} (LoRA {counts['lora']:,}); sequence {model.seq.to_dict()}")
     dm = VLADataModule(train_enc, val_enc, tok, params, seed)
     ckpt = LastCheckpoint(ckpt_dir / LAST)

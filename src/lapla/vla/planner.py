@@ -121,6 +121,7 @@ class Planner:
         return cls(model, params, layout, backbone, config)
 
     def batch(self, observation: dict, blank: bool = False) -> dict:
+        from lapla.data.route import ROUTE_POINTS
         from lapla.data.schema import COMMANDS
         from lapla.vla.backbone import visual_token_ids
         from lapla.vla.data import frame_images
@@ -137,8 +138,13 @@ class Planner:
         cmd = observation["command"]
         cmd = COMMANDS.index(cmd) if isinstance(cmd, str) else int(cmd)
         ids = visual_token_ids(self.backbone, frame_images(images, self.params.backbone.image_size, blank))
+        route = observation.get("route")
+        route_valid = route is not None and bool(observation.get("route_valid", True))
+        route = np.asarray(route, np.float32).reshape(ROUTE_POINTS, 2) if route_valid else np.zeros((ROUTE_POINTS, 2),
+                                                                                                    np.float32)
         return {"visual_ids": ids.view(1, -1), "hist_feat": torch.from_numpy(history_features(hist, valid))[None],
-                "command": torch.tensor([cmd])}
+                "command": torch.tensor([cmd]), "route": torch.from_numpy(route)[None],
+                "route_valid": torch.tensor([route_valid])}
 
     @torch.no_grad()
     def plan(self, observation: dict, blank: bool = False) -> dict:
@@ -146,8 +152,10 @@ class Planner:
         numpy float32. The observation: ``images`` ((H+1) x C encoded bytes or (H, W, 3) uint8
         arrays, oldest frame first, cameras in the layout's order), ``ego_history`` ((P+1, 3)
         poses, current last),
-        optional ``history_valid``, ``command`` (0/1/2 or left/straight/right); ``speed`` is
-        accepted and unused (the sequence carries no ego status). ``blank``: every view replaced by a
+        optional ``history_valid``, ``command`` (0/1/2 or left/straight/right), optional ``route``
+        ((ROUTE_POINTS, 2) route points, lapla.data.route.route_points) and ``route_valid``
+        (no route: the route tokens are masked out); ``speed`` is accepted and unused (the
+        sequence carries no ego status). ``blank``: every view replaced by a
         black image (the camera-use check)."""
         from lapla.vla.heads import select
 

@@ -1,4 +1,4 @@
-"""The multimodal sequence X = [V_{-H..0}, A_{-P..-1}, N, P, Q] of one planning moment.
+"""The multimodal sequence X = [V_{-H..0}, A_{-P..-1}, R, N, P, Q] of one planning moment.
 
 ======  ===========================================  ===================================================
 part    length (tiny default)                        content
@@ -8,6 +8,8 @@ V       (H+1) * C * rows * (cols + 1)  (2*4*42=336)  Emu3 visual token ids of ev
                                                      one end-of-line token after each row
 A       P (4)                                        phi_hist(z_q,t) of the ego-history features, spliced
                                                      in as embeddings
+R       vla.route_tokens (8; 0 = the paper's)       phi_route of the route points 5, 10, .. m ahead
+                                                     (lapla.data.route), masked out without a route
 N       L_N (padded to the longest command)          navigation instruction (command + planning task)
 P       T = F (6)                                    learnable action queries <act_0..T-1>
 Q       <= vqa_max_tokens, training only             "Question: ... Answer: ..." pairs; loss on answers
@@ -37,10 +39,11 @@ class SequenceLayout:
     n_instruction: int
     n_queries: int
     vqa_max_tokens: int
+    n_route: int = 0
 
     @property
     def query_start(self) -> int:
-        return self.n_visual + self.n_history + self.n_instruction
+        return self.n_visual + self.n_history + self.n_route + self.n_instruction
 
     @property
     def prefix_length(self) -> int:

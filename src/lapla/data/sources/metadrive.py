@@ -8,19 +8,27 @@ the traffic boxes and the four camera views (:mod:`lapla.data.camera_rig`) are r
 Frames are then cut from the keyframe sequence: keyframe k becomes a frame when its P history
 poses, H history camera frames and F future poses all exist.
 
-Filtering (counted in the extract report): an episode in which the ego collides with a vehicle
-or object is dropped whole; a frame whose window (history..future) contains a step where the
-IDM ego is off the road (it cuts some sharp corners) is dropped, since its trajectory is not one
-to imitate. MetaDrive's assets are not on PyPI and its first reset tries to download them: the
+Filtering (counted in the extract report): an episode is cut at the first keyframe after a
+collision of the ego with a vehicle or object (its earlier frames, whose futures end before the
+contact, are kept); a frame whose future contains a step where the IDM ego is off the road (it
+cuts some sharp corners) is dropped, since its trajectory is not one to imitate.
+
+Recovery data (``recovery_share`` > 0, DART-style): in that share of the episodes, chosen by map
+seed, :class:`NoisyIDM` adds bursts of a constant steering offset to the expert's action; a frame
+whose future (keyframes 1..F) holds a noisy step is dropped, so every label is the expert's own
+driving, including its corrections from the states the noise left it in (which the history and the
+cameras show). MetaDrive's assets are not on PyPI and its first reset tries to download them: the
 no-render path needs none, so the pull is disabled before the env is created.
 
-The navigation command comes from the route: MetaDrive's navigation module compares the lane
-of the next route checkpoint with the current one ('left' / 'forward' / 'right').
+The navigation command and the route come from MetaDrive's navigation route through
+:mod:`lapla.data.route`: the waypoints the closed-loop harness would submit at that moment, turned
+into the command and route points by the functions `lapla serve` applies.
 """
 
 from __future__ import annotations
 
 import collections
+import functools
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -30,11 +38,11 @@ from tqdm import tqdm
 from lapla.data import bev
 from lapla.data.camera_rig import CameraRig, CameraSpec, GroundMap
 from lapla.data.images import encode_png
+from lapla.data.route import COMMAND_IDS, Route, command_from_route, route_points, route_waypoints
 from lapla.data.schema import CATEGORY_VEHICLE, Frame, Layout
 from lapla.data.vqa import templated_vqa
 
 SIM_STEP = 0.1  # seconds per env.step: physics_world_step_size 0.02 x decision_repeat 5
-NAV_COMMANDS = {"left": 0, "forward": 1, "right": 2}
 AGENT_RANGE = 75.0  # metres; agents further away are not recorded
 
 
@@ -44,23 +52,90 @@ class Keyframe:
     pose: np.ndarray  # world (x, y, heading)
     speed: float
     command: int
+    route: np.ndarray  # (ROUTE_POINTS, 2) ego frame
+    route_valid: bool
     off_road: bool
+    noisy: bool  # a steering-noise burst acted since the previous keyframe
     lane_count: int
     traffic: np.ndarray  # world (K, 8): x, y, heading, length, width, vx, vy, category
     images: list[bytes]
 
 
+@functools.cache
+def noisy_idm_policy():
+    from metadrive.policy.idm_policy import IDMPolicy
+
+    class NoisyIDM(IDMPolicy):
+        """MetaDrive's IDM expert, plus ``steer_offset`` on its steering while that is non-zero."""
+
+        steer_offset = 0.0
+
+        def act(self, *args, **kwargs):
+            action = super().act(*args, **kwargs)
+            if self.steer_offset:
+                action = [float(np.clip(action[0] + self.steer_offset, -1.0, 1.0)), float(action[1])]
+                self.action_info["action"] = action
+            return action
+
+    return NoisyIDM
+
+
+def route_polyline(env, spacing: float = 1.0) -> np.ndarray:
+    """World (N, 2) points along the navigation route: per road of the route, the lane with the
+    ego's start lane index (clipped to the road's lane count), sampled every ``spacing`` metres."""
+    nav = env.agent.navigation
+    graph = env.current_map.road_network.graph
+    index = env.agent.lane_index[2]
+    pts = []
+    for a, b in zip(nav.checkpoints[:-1], nav.checkpoints[1:]):
+        lanes = graph[a][b]
+        lane = lanes[min(index, len(lanes) - 1)]
+        s = np.linspace(0.0, lane.length, max(2, int(lane.length / spacing) + 1))
+        pts.extend(lane.position(si, 0.0) for si in s)
+    return np.asarray(pts, np.float64)[:, :2]
+
+
+def route_at(route: Route, s: float, pose) -> tuple[int, np.ndarray, bool]:
+    """(command id, route points, valid) at progress ``s`` and world ``pose``: what `lapla serve`
+    derives from the waypoints the closed-loop harness submits there."""
+    waypoints = route_waypoints(route, s, pose)
+    points, ok = route_points(waypoints)
+    return COMMAND_IDS[command_from_route(waypoints) or "straight"], points, ok
+
+
+class SteeringNoise:
+    """Bursts of a constant steering offset (see the module docstring), seeded per episode."""
+
+    def __init__(self, params, seed: int, step_s: float):
+        self.rng = np.random.default_rng([seed, 7])
+        self.on = self.rng.random() < params.recovery_share
+        self.p_start = params.noise_rate_hz * step_s
+        self.params, self.step_s, self.left, self.offset = params, step_s, 0, 0.0
+
+    def next(self) -> float:
+        if not self.on:
+            return 0.0
+        if self.left <= 0 and self.rng.random() < self.p_start:
+            lo, hi = self.params.noise_burst_s
+            self.left = max(1, round(self.rng.uniform(lo, hi) / self.step_s))
+            self.offset = float(self.rng.choice([-1.0, 1.0]) * self.rng.uniform(0.3, 1.0) * self.params.noise_steer)
+        if self.left <= 0:
+            return 0.0
+        self.left -= 1
+        return self.offset
+
+
 def make_env(params, num_scenarios: int):
-    """A no-render MetaDrive env with IDM ego and traffic; the asset download is disabled."""
+    """A no-render MetaDrive env with IDM ego (:class:`NoisyIDM`) and IDM traffic; the asset
+    download is disabled."""
     from metadrive.engine.base_engine import BaseEngine
     from metadrive.envs import MetaDriveEnv
-    from metadrive.policy.idm_policy import IDMPolicy
 
     BaseEngine.try_pull_asset = lambda self: None  # the no-render path needs no assets
     return MetaDriveEnv(
         dict(
             use_render=False,
-            agent_policy=IDMPolicy,
+            agent_policy=noisy_idm_policy(),
             start_seed=params.start_seed,
             num_scenarios=num_scenarios,
             traffic_density=params.traffic_density,
@@ -100,22 +175,30 @@ def traffic_boxes(env) -> np.ndarray:
 
 
 def run_episode(env, seed: int, params, rig: CameraRig, dt: float) -> tuple[list[Keyframe], list[np.ndarray], dict]:
-    """Drive one episode; returns its keyframes, the map's road polygons and episode facts."""
+    """Drive one episode; returns its keyframes (cut at a collision), the map's road polygons and
+    episode facts."""
     stride = round(dt / SIM_STEP)
     if abs(stride * SIM_STEP - dt) > 1e-6:
         raise ValueError(f"extract.layout.dt = {dt}: MetaDrive needs a multiple of {SIM_STEP} s")
     env.reset(seed=seed)
+    policy = env.engine.get_policy(env.agent.id)
+    noise = SteeringNoise(params, seed, SIM_STEP)
     ground, polygons = ground_map(env, params.lane_line_width)
     graph = env.current_map.road_network.graph
+    route = Route(route_polyline(env))
     keyframes: list[Keyframe] = []
     crashed = False
-    off_road_since_last = False
+    off_road_since_last = noisy_since_last = False
+    s_route = None
     steps = int(params.episode_seconds / SIM_STEP)
     info = {}
     for step in range(steps + 1):
+        ego = env.agent
+        x, y = ego.position
+        s_route, _ = route.project((x, y), s_route)
         if step % stride == 0:
-            ego = env.agent
-            x, y = ego.position
+            if crashed:  # the episode is cut at its first collision
+                break
             pose = np.array([x, y, ego.heading_theta], np.float64)
             traffic = traffic_boxes(env)
             near = np.hypot(traffic[:, 0] - x, traffic[:, 1] - y) < AGENT_RANGE
@@ -123,27 +206,34 @@ def run_episode(env, seed: int, params, rig: CameraRig, dt: float) -> tuple[list
             labels = rig.render(ground, tuple(pose), traffic[:, [0, 1, 2, 3, 4, 8]])
             images = [encode_png(rgb) for rgb in rig.colorize(labels)]
             start, end, _ = ego.lane_index
+            command, points, valid = route_at(route, s_route, pose)
             keyframes.append(
                 Keyframe(
                     timestamp_us=round(step * SIM_STEP * 1e6),
                     pose=pose,
                     speed=float(ego.speed),
-                    command=NAV_COMMANDS.get(info.get("navigation_command", "forward"), 1),
+                    command=command,
+                    route=points,
+                    route_valid=valid,
                     off_road=off_road_since_last,
+                    noisy=noisy_since_last,
                     lane_count=len(graph.get(start, {}).get(end, [])) or 1,
                     traffic=traffic[:, :8],
                     images=images,
                 )
             )
-            off_road_since_last = False
+            off_road_since_last = noisy_since_last = False
         if step == steps:
             break
+        policy.steer_offset = noise.next()
+        noisy_since_last |= policy.steer_offset != 0.0
         _, _, terminated, truncated, info = env.step([0.0, 0.0])
         off_road_since_last |= bool(info["out_of_road"])
         crashed |= bool(info["crash_vehicle"] or info["crash_object"] or info["crash_building"])
         if terminated or truncated:
             break
-    return keyframes, polygons, {"crashed": crashed, "arrived": bool(info.get("arrive_dest", False))}
+    return keyframes, polygons, {"crashed": crashed, "arrived": bool(info.get("arrive_dest", False)),
+                                 "recovery": noise.on}
 
 
 def frames_from_keyframes(keys: list[Keyframe], polygons, layout: Layout, scene_id: str, split: str,
@@ -153,8 +243,11 @@ def frames_from_keyframes(keys: list[Keyframe], polygons, layout: Layout, scene_
     g, res = layout.grid_size, layout.grid_resolution
     for k in range(max(p, h), len(keys) - f):
         window = keys[k - p : k + f + 1]
-        if any(key.off_road for key in window[1:]):
-            counts["ego_off_road_window"] += 1
+        if any(key.off_road for key in window[p + 1 :]):
+            counts["ego_off_road_future"] += 1
+            continue
+        if any(key.noisy for key in window[p + 1 :]):
+            counts["steering_noise_future"] += 1
             continue
         now = keys[k]
         poses = np.stack([key.pose for key in window])
@@ -183,6 +276,8 @@ def frames_from_keyframes(keys: list[Keyframe], polygons, layout: Layout, scene_
             drivable=drivable,
             drivable_valid=True,
             vqa=templated_vqa(agents[0], now.command, now.speed, now.lane_count),
+            route=now.route,
+            route_valid=now.route_valid,
         )
 
 
@@ -194,32 +289,75 @@ def _agents_in_ego_frame(traffic: np.ndarray, origin: np.ndarray) -> np.ndarray:
     return out.astype(np.float32)
 
 
+def _episode(job: tuple[int, str], params, layout: Layout, cameras: list[CameraSpec], num_scenarios: int):
+    """One map seed -> (frames, trajectory row or None, counts); the env is made once per process."""
+    global _ENV, _RIG
+    if _ENV is None:
+        _ENV, _RIG = make_env(params, num_scenarios=num_scenarios), CameraRig(cameras)
+    seed, split = job
+    counts: collections.Counter = collections.Counter()
+    keys, polygons, facts = run_episode(_ENV, seed, params, _RIG, layout.dt)
+    counts["episodes"] += 1
+    counts["episodes_recovery"] += int(facts["recovery"])
+    if facts["crashed"]:
+        counts["episodes_cut_crash"] += 1
+    scene_id = f"map{seed}"
+    if len(keys) < 2:
+        return [], None, counts
+    trajectory = {"trajectory_id": f"metadrive/{scene_id}", "source": "metadrive", "split": split, "kind": "driving",
+                  "dt": float(layout.dt), "poses": np.stack([key.pose for key in keys]).astype(np.float32).tolist()}
+    frames = list(frames_from_keyframes(keys, polygons, layout, scene_id, split, counts))
+    return frames, trajectory, counts
+
+
+_ENV = _RIG = None
+
+
+def _close_env() -> None:
+    global _ENV, _RIG
+    if _ENV is not None:
+        _ENV.close()
+    _ENV = _RIG = None
+
+
 def collect(params, layout: Layout, cameras: list[CameraSpec], counts: collections.Counter,
             trajectories: list[dict]) -> Iterator[Frame]:
-    """Yield every frame of the train and val map seeds; append each kept episode's ego
-    trajectory (keyframe poses) to ``trajectories``; count drops in ``counts``."""
+    """Yield every frame of the train and val map seeds in map order; append each episode's ego
+    trajectory (keyframe poses) to ``trajectories``; count drops in ``counts``. With
+    ``params.workers > 1`` the maps run in that many processes (each with its own env), merged
+    in map order (the output depends on ``workers``: see :func:`collect`'s body)."""
     seeds = [(params.start_seed + i, "train") for i in range(params.train_maps)]
     seeds += [(params.start_seed + params.train_maps + i, "val") for i in range(params.val_maps)]
-    rig = CameraRig(cameras)
-    env = make_env(params, num_scenarios=len(seeds))
+    work = functools.partial(_episode, params=params, layout=layout, cameras=cameras, num_scenarios=len(seeds))
+    if params.workers > 1 and len(seeds) > 1:
+        # worker w drives maps w, w + W, ... in order in one env (MetaDrive's physics carries state
+        # across the episodes of an env, so the assignment is fixed by ``workers``); merged in map order
+        import multiprocessing as mp
+
+        n = min(params.workers, len(seeds))
+        with mp.get_context("spawn").Pool(n, initializer=_worker_init) as pool:
+            chunks = pool.map(functools.partial(_episodes, work=work), [seeds[w::n] for w in range(n)])
+        results = [chunks[i % n][i // n] for i in range(len(seeds))]
+    else:
+        results = map(work, seeds)
     try:
-        for seed, split in tqdm(seeds, desc="metadrive maps", unit="map"):
-            keys, polygons, facts = run_episode(env, seed, params, rig, layout.dt)
-            counts["episodes"] += 1
-            if facts["crashed"]:
-                counts["episodes_dropped_crash"] += 1
-                continue
-            scene_id = f"map{seed}"
-            trajectories.append(
-                {
-                    "trajectory_id": f"metadrive/{scene_id}",
-                    "source": "metadrive",
-                    "split": split,
-                    "kind": "driving",
-                    "dt": float(layout.dt),
-                    "poses": np.stack([key.pose for key in keys]).astype(np.float32).tolist(),
-                }
-            )
-            yield from frames_from_keyframes(keys, polygons, layout, scene_id, split, counts)
+        for frames, trajectory, c in tqdm(results, total=len(seeds), desc="metadrive maps", unit="map"):
+            counts.update(c)
+            if trajectory is not None:
+                trajectories.append(trajectory)
+            yield from frames
     finally:
-        env.close()
+        _close_env()
+
+
+def _episodes(jobs, work):
+    try:
+        return [work(job) for job in jobs]
+    finally:
+        _close_env()
+
+
+def _worker_init() -> None:
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
