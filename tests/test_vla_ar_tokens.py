@@ -125,7 +125,7 @@ def test_new_rows_get_gradients_original_rows_do_not(env):
     model, module = _fresh(env)
     names = set(model.trainable_names())
     assert set(NEW_ROWS) <= names
-    assert all("lora_" in n or n.startswith("phi_hist.") or n in NEW_ROWS for n in names), names
+    assert all("lora_" in n or n.startswith(("phi_hist.", "phi_route.")) or n in NEW_ROWS for n in names), names
     emb, head = model.emu.get_input_embeddings(), model.emu.lm_head
     assert not emb.base.weight.requires_grad and not head.base.weight.requires_grad
     base = {n: p.detach().clone() for n, p in model.named_parameters() if not p.requires_grad}
@@ -207,3 +207,22 @@ def test_planner_load_and_plan(env):
     np.testing.assert_allclose(out["candidates"], ref["candidates"][0].numpy(), atol=1e-5)
     codes = tokens - result["model"].base_vocab
     np.testing.assert_allclose(out["plan"], decode_codes(codes[None], planner.model.codebook.numpy())[0], atol=1e-5)
+
+
+def test_route_tokens_precede_the_instruction_and_steer_decoding(env):
+    """ar_tokens reads LaPla's conditioning [V, A, R, N]: a_0 is predicted from the last real
+    instruction token, after the route tokens, so the route changes the first action's logits."""
+    model, _ = _fresh(env)
+    model.eval()
+    batch = {k: v for k, v in env["batch"].items()}
+    batch["route_valid"] = torch.ones_like(batch["route_valid"])
+    emb, mask, last = model.context(batch)
+    seq = model.seq
+    assert seq.n_route == env["params"].route_tokens == 8
+    assert emb.shape[1] == seq.query_start and int(last.max()) < seq.query_start
+    n_real = model.instr_mask[batch["command"].long()].sum(1)
+    assert torch.equal(last, seq.query_start - seq.n_instruction + n_real - 1)
+    with torch.no_grad():
+        a = model.generate(batch)["logits"][:, 0]
+        b = model.generate(dict(batch, route=batch["route"] + torch.tensor([0.0, 10.0])))["logits"][:, 0]
+    assert not torch.allclose(a, b)

@@ -203,3 +203,74 @@ def test_params_validation_names_key_and_value():
     from lapla.config import load_section
 
     assert load_section("vla").variant == "M3"  # the repo's params.yaml validates
+
+
+# ---------------------------------------------------------------------- the default recipe
+@pytest.fixture(scope="module")
+def env_default(env):
+    """The embedded default's recipe: the whole language model tuned, N = 1, 8 route tokens."""
+    from lapla.vla.backbone import load_backbone
+    from lapla.vla.module import build_module
+
+    params = env["params"].model_copy(update={"tune": "full", "deterministic": True, "route_tokens": 8})
+    backbone, tok = load_backbone(env["bdir"])  # a fresh copy: LoRA injection changes a backbone in place
+    model, module = build_module(params, env["layout"], backbone, tok, env["prior"],
+                                 env["enc"].visual_ids.shape[1], 0)
+    return dict(env, params=params, model=model, module=module)
+
+
+def test_full_tune_trains_the_language_model_not_the_image_tokenizer(env_default):
+    model, batch = env_default["model"], dict(env_default["batch"])
+    batch["route_valid"] = torch.ones_like(batch["route_valid"])
+    model.zero_grad(set_to_none=True)
+    env_default["module"].losses(batch)["loss"].backward()
+    trainable = model.trainable_names()
+    assert not any("lora_" in n or "perturb" in n or "phi_score" in n for n in trainable)
+    assert not any("vqmodel" in n for n in trainable)
+    assert any(n.startswith("emu.model.text_model.layers.") for n in trainable)
+    assert "emu.lm_head.weight" in trainable and any(n.startswith("phi_route.") for n in trainable)
+    for name, p in model.named_parameters():
+        if p.requires_grad and "embed_tokens" not in name:  # embedding rows of unused tokens get none
+            assert p.grad is not None and p.grad.abs().sum() > 0, f"{name} got no gradient"
+        if "vqmodel" in name:
+            assert not p.requires_grad and p.grad is None
+    # one optimizer group at vla.train.backbone_lr, the new parts at vla.train.lr
+    opt = env_default["module"].configure_optimizers()["optimizer"]
+    t = env_default["params"].train
+    assert sorted(g["initial_lr"] if "initial_lr" in g else g["lr"] for g in opt.param_groups) == sorted(
+        [t.backbone_lr, t.lr])
+    model.zero_grad(set_to_none=True)
+
+
+def test_plan_follows_the_route_tokens_and_ignores_an_invalid_route(env_default):
+    model, batch = env_default["model"], dict(env_default["batch"])
+    model.eval()
+    valid = dict(batch, route_valid=torch.ones_like(batch["route_valid"]))
+    bent = dict(valid, route=valid["route"] + torch.tensor([0.0, 8.0]))
+    invalid = dict(batch, route_valid=torch.zeros_like(batch["route_valid"]))
+    invalid_bent = dict(invalid, route=invalid["route"] + torch.tensor([0.0, 8.0]))
+    with torch.no_grad():
+        a, b = model(valid)["candidates"], model(bent)["candidates"]
+        c, d = model(invalid)["candidates"], model(invalid_bent)["candidates"]
+    assert a.shape[1] == 1  # deterministic: one candidate
+    assert not torch.allclose(a, b)
+    torch.testing.assert_close(c, d)  # a masked-out route is not seen
+    assert model.seq.n_route == 8 and model.seq.query_start == (model.seq.n_visual + model.seq.n_history + 8
+                                                                 + model.seq.n_instruction)
+
+
+def test_route_tokens_zero_is_the_papers_sequence(env):
+    from lapla.vla.module import build_module
+
+    from lapla.vla.backbone import load_backbone
+
+    params = env["params"].model_copy(update={"route_tokens": 0})
+    backbone, tok = load_backbone(env["bdir"])
+    model, _ = build_module(params, env["layout"], backbone, tok, env["prior"], env["enc"].visual_ids.shape[1], 0)
+    model.eval()
+    batch = dict(env["batch"], route_valid=torch.ones_like(env["batch"]["route_valid"]))
+    with torch.no_grad():
+        a = model(batch)["candidates"]
+        b = model(dict(batch, route=batch["route"] * 3))["candidates"]
+    torch.testing.assert_close(a, b)
+    assert model.seq.n_route == 0 and not hasattr(model, "phi_route")

@@ -148,6 +148,28 @@ def _promote(args) -> int:
     return cli(args)
 
 
+def _eval_closed(args) -> int:
+    from lapla.closed_loop.score import score
+    from lapla.config import load_section
+
+    planners = {}
+    for item in args.planner:
+        row, _, path = item.partition("=")
+        if row == "expert" and not path:
+            planners["expert"] = ""
+            continue
+        if not row or not path:
+            print(f"lapla eval closed: --planner {item!r}: expected ROW=PATH", file=sys.stderr)
+            return 2
+        planners[row] = path
+    params = load_section("eval_closed", args.params)
+    summary = score(params, planners, args.scenarios, args.output, args.workers)
+    for row, agg in summary["rows"].items():
+        print(f"{row}: SR {agg['success_rate']:.1f} FC {agg['fault_collision_rate']:.1f} OR {agg['offroad_rate']:.1f} "
+              f"RC {agg['route_completion']:.1f} ({agg['scenarios']} scenarios; failed {agg['failed']})")
+    return 0
+
+
 def _set_tracking(params_path: str) -> None:
     import os
 
@@ -190,6 +212,15 @@ def main(argv: list[str] | None = None) -> int:
     metrics.add_argument("--input", required=True, help=".npz with pred_xy, gt_xy, gt_mask, occupancy [, candidates]")
     metrics.add_argument("--output", required=True, help="JSON to write")
     metrics.set_defaults(func=_eval_metrics)
+
+    closed = ev.add_parser("closed", help="score planners closed-loop on a scenario file (tuning: not closed_loop_v1)")
+    closed.add_argument("--planner", action="append", required=True, metavar="ROW=PATH",
+                        help="a row name and its planner (directory or baseline artifact); 'expert' for the IDM expert")
+    closed.add_argument("--scenarios", required=True, help="a scenario file (python -m lapla.closed_loop.scenarios)")
+    closed.add_argument("--output", required=True, help="folder for the rows' scenarios.csv and summary.json")
+    closed.add_argument("--workers", type=int, default=2, help="shards driven at once (one process each)")
+    closed.add_argument("--params", default="params.yaml", help="for the eval_closed section (controller, rate)")
+    closed.set_defaults(func=_eval_closed)
 
     srv = sub.add_parser("serve", help="the AlpaSim-compatible gRPC driver service (egodriver.EgodriverService)")
     srv.add_argument("--planner", required=True, help="a planner directory or an MLflow models:/ or runs:/ URI")

@@ -40,7 +40,29 @@ def by_command(pred: np.ndarray, data: dict) -> dict:
 
 def observation(frame: Frame) -> dict:
     return {"images": frame.images, "ego_history": frame.ego_history, "history_valid": frame.history_valid,
-            "command": frame.command, "speed": frame.speed}
+            "command": frame.command, "route": frame.route, "route_valid": frame.route_valid, "speed": frame.speed}
+
+
+def input_checks(planner, val: list[Frame], plan: np.ndarray) -> dict:
+    """Does the planner read its conditioning? The mean change (m, over the T waypoints) of its
+    plan when the command is swapped (left <-> right, straight -> left) and when the route is
+    mirrored (y -> -y; frames with a route), and on the frames whose route bends (> 2 m lateral
+    30 m ahead) the share whose plan moves toward the mirrored route at the horizon."""
+    swap = {0: 2, 1: 0, 2: 0}
+    swapped = np.stack([planner.plan({**observation(fr), "command": swap[int(fr.command)]})["plan"][:, :2]
+                        for fr in val])
+    out = {"command_swap_plan_change_m": float(np.linalg.norm(plan - swapped, axis=-1).mean())}
+    routed = [i for i, fr in enumerate(val) if fr.route_valid]
+    if routed and getattr(planner.params, "route_tokens", 0):
+        mirrored = np.stack([planner.plan({**observation(val[i]), "route": val[i].route * np.float32([1, -1])})["plan"][:, :2]
+                             for i in routed])
+        out["route_mirror_plan_change_m"] = float(np.linalg.norm(plan[routed] - mirrored, axis=-1).mean())
+        bent = np.array([abs(val[i].route[5, 1]) > 2.0 for i in routed])  # the route bends by 30 m ahead
+        if bent.any():
+            lateral = np.array([val[i].route[5, 1] for i in routed])[bent]
+            moved = mirrored[bent, -1, 1] - plan[routed][bent, -1, 1]
+            out["route_mirror_follows_share"] = float(np.mean(np.sign(moved) == -np.sign(lateral)))
+    return out
 
 
 def run(params, dataset_dir: str, seed: int) -> dict:
@@ -77,6 +99,7 @@ def run(params, dataset_dir: str, seed: int) -> dict:
             blanked = np.stack([planner.plan(observation(fr), blank=True)["plan"][:, :2] for fr in val])
             predictions[f"LaPla {variant} (N=1 plan, cameras blanked)"] = (blanked, None)
             planner_info["cameras_blanked_plan_change_m"] = float(np.linalg.norm(plan - blanked, axis=-1).mean())
+        planner_info.update(input_checks(planner, val, plan))
     rows, commands, figures = [], {}, []
     spread = np.linspace(0, len(val) - 1, min(params.plot_frames, len(val))).round().astype(int) if params.plot_frames else []
     for label, (pred, cands) in predictions.items():

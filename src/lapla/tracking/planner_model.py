@@ -9,6 +9,8 @@ Input: one row per observation, columns
     ego_history     (P+1) x 3 poses [x, y, heading] in the current ego frame, current last
     command         "left" | "straight" | "right" (or "0" / "1" / "2")
     history_valid   optional, P+1 booleans
+    route           optional, R x 2 route points [x, y] every 5 m from 5 m ahead, ego frame
+                    (lapla.data.route.route_points); absent: no route (the route tokens are masked)
 Output: one row per observation, columns ``plan`` (T x 3) and ``candidates`` (N x T x 3).
 
     model = mlflow.pyfunc.load_model("models:/lapla-planner@champion")
@@ -52,6 +54,9 @@ def observation(row: dict) -> dict:
     valid = row.get("history_valid")
     if valid is not None and not (isinstance(valid, float) and np.isnan(valid)):
         obs["history_valid"] = np.asarray(_nested(valid), bool)
+    route = row.get("route")
+    if route is not None and not (isinstance(route, float) and np.isnan(route)):
+        obs["route"], obs["route_valid"] = np.asarray(_nested(route), np.float32), True
     return obs
 
 

@@ -119,7 +119,8 @@ def planner_signature():
     from mlflow.types.schema import Array, ColSpec, DataType, Schema
 
     inputs = Schema([ColSpec(Array(DataType.string), "images"), ColSpec(Array(Array(DataType.double)), "ego_history"),
-                     ColSpec(DataType.string, "command"), ColSpec(Array(DataType.boolean), "history_valid", required=False)])
+                     ColSpec(DataType.string, "command"), ColSpec(Array(DataType.boolean), "history_valid", required=False),
+                     ColSpec(Array(Array(DataType.double)), "route", required=False)])
     outputs = Schema([ColSpec(Array(Array(DataType.double)), "plan"),
                       ColSpec(Array(Array(Array(DataType.double))), "candidates")])
     return ModelSignature(inputs, outputs)
@@ -133,13 +134,16 @@ def input_example(planner_dir: str | Path):
     import pandas as pd
 
     from lapla.data.images import encode_png
+    from lapla.data.route import ROUTE_POINTS
 
     layout = json.loads((Path(planner_dir) / "config.json").read_text())["layout"]
     n = (layout["history_frames"] + 1) * len(layout["cameras"])
     png = encode_png(np.full((layout["image_height"], layout["image_width"], 3), 128, np.uint8))
     steps = layout["history_steps"]
     history = [[-5.0 * layout["dt"] * (steps - i), 0.0, 0.0] for i in range(steps + 1)]
-    return pd.DataFrame([{"images": [base64.b64encode(png).decode()] * n, "ego_history": history, "command": "straight"}])
+    route = [[5.0 * (i + 1), 0.0] for i in range(ROUTE_POINTS)]
+    return pd.DataFrame([{"images": [base64.b64encode(png).decode()] * n, "ego_history": history, "command": "straight",
+                          "route": route}])
 
 
 def pip_requirements() -> list[str]:

@@ -1,0 +1,55 @@
+"""Score planners closed-loop on any scenario file, outside the DVC graph: ``lapla eval closed``.
+
+For tuning on scenarios generated from other seeds (``python -m lapla.closed_loop.scenarios
+--write FILE --start-seed S``), never on the evaluation set ``closed_loop_v1``. Each planner (a
+path, a baseline artifact, or ``expert``) drives every scenario of the file through the same code as
+the ``eval_closed`` stage (a real ``lapla serve`` per shard, the controller of ``eval_closed``'s
+params); ``workers`` shards run at once, one process each. Writes ``<output>/<row>/scenarios.csv``
+and ``<output>/summary.json`` (the aggregate per row, and per row the scenario ids it failed).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+from pathlib import Path
+
+from lapla.config.eval_closed import EXPERT
+
+
+def _shard(args) -> tuple[list[dict], dict]:
+    params, row, shard, out = args
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from lapla.closed_loop.shard import read_rows, run_shard
+
+    d = Path(out) / f"{row}-{shard}"
+    timing = run_shard(params, row, shard, d, d / "gifs", progress=False)
+    return read_rows(d / "scenarios.csv"), timing
+
+
+def score(params, planners: dict[str, str], scenarios: str, output: str, workers: int = 2) -> dict:
+    """{row: aggregate} of every planner row on ``scenarios`` (see the module docstring)."""
+    from lapla.closed_loop import metrics
+    from lapla.closed_loop.shard import write_rows
+
+    rows = {k: v for k, v in planners.items() if k != EXPERT}
+    run_params = params.model_copy(update={"scenarios": str(scenarios), "planners": rows, "shards": workers,
+                                           "gif_scenarios": []})
+    out = Path(output)
+    jobs = [(run_params, row, shard, out / "shards") for row in planners for shard in range(workers)]
+    with mp.get_context("spawn").Pool(workers) as pool:
+        results = pool.map(_shard, jobs, chunksize=1)
+    summary = {"scenarios": str(scenarios), "rows": {}}
+    for row in planners:
+        mine = [r for (job, r) in zip(jobs, results) if job[1] == row]
+        scen = sorted((x for rs, _ in mine for x in rs), key=lambda x: x["scenario"])
+        replans = [s for _, t in mine for s in t["replan_s"]]
+        agg = metrics.aggregate(scen, len(replans) / sum(replans) if replans else None)
+        agg["failed"] = [x["scenario"] for x in scen if not x["success"]]
+        agg["scenarios"] = len(scen)
+        summary["rows"][row] = agg
+        write_rows(scen, out / row / "scenarios.csv")
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
