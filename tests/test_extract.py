@@ -216,6 +216,10 @@ def test_metadrive_extract(metadrive_run):
         assert table.num_rows > 0 and set(table.column("source").to_pylist()) == {source}
     assert report["trajectories/bicycle"] == params.bicycle.trajectories == 50
     assert 1 <= report["trajectories/source"] <= params.metadrive.train_maps + params.metadrive.val_maps
+    # the command and the route: what `lapla serve` would derive from the harness's waypoints
+    assert all(fr.route_valid and fr.route.shape == (12, 2) for fr in frames)
+    assert all(np.all(np.diff(fr.route[:, 0]) > -5.0) and abs(fr.route[0, 1]) < 2.5 for fr in frames)
+    assert {"episodes", "episodes_recovery", "episodes_cut_crash"} <= set(report)
 
 
 # ------------------------------------------------------------------ (e) nuScenes through extract.run
@@ -268,3 +272,53 @@ def test_source_frames_signature():  # the contract the fakes above stand in for
     assert list(inspect.signature(extract.source_frames).parameters) == [
         "params", "base", "layout", "counts", "trajectories"]
 
+
+
+# ------------------------------------------------------------------ (f) recovery data and cuts
+
+def _keyframes(n: int, noisy=(), off_road=()):
+    from lapla.data.route import ROUTE_POINTS
+    from lapla.data.sources.metadrive import Keyframe
+
+    return [Keyframe(timestamp_us=500_000 * k, pose=np.array([5.0 * k, 0.0, 0.0]), speed=10.0, command=1,
+                     route=np.zeros((ROUTE_POINTS, 2), np.float32), route_valid=True, off_road=k in off_road,
+                     noisy=k in noisy, lane_count=1, traffic=np.zeros((0, 8)), images=[b"png"] * 2)
+            for k in range(n)]
+
+
+def test_frames_with_noise_or_off_road_in_their_future_are_dropped_history_kept():
+    import collections
+
+    from lapla.data.schema import Layout
+    from lapla.data.sources.metadrive import frames_from_keyframes
+
+    layout = Layout(cameras=("CAM_A",), history_frames=1, history_steps=4, future_steps=6, dt=0.5,
+                    image_width=16, image_height=16)
+    polygon = [np.array([[-100.0, -10.0], [200.0, -10.0], [200.0, 10.0], [-100.0, 10.0]])]
+    counts = collections.Counter()
+    keys = _keyframes(30, noisy={12}, off_road={20})
+    kept = {int(f.sample_id[-4:]) for f in frames_from_keyframes(keys, polygon, layout, "m", "train", counts)}
+    # frame k's future is keyframes k+1..k+6: noise at 12 drops frames 6..11, off-road at 20 drops 14..19
+    assert kept == set(range(4, 24)) - set(range(6, 12)) - set(range(14, 20))
+    assert counts["steering_noise_future"] == 6 and counts["ego_off_road_future"] == 6
+    assert 12 in kept and 13 in kept  # the noise in their history: the expert's recovery is the label
+
+
+def test_steering_noise_bursts_are_seeded_bounded_and_off_by_default():
+    from lapla.config import validate_section
+    from lapla.data.sources.metadrive import SteeringNoise
+
+    params = tiny_params()["extract"]
+    off = validate_section("extract", {**params, "metadrive": {**params["metadrive"], "recovery_share": 0.0}}).metadrive
+    assert not any(SteeringNoise(off, seed, 0.1).next() for seed in range(20) for _ in range(50))
+    on = validate_section("extract", {**params, "metadrive": {**params["metadrive"], "recovery_share": 1.0,
+                                                             "noise_rate_hz": 1.0}}).metadrive
+    a = [SteeringNoise(on, 3, 0.1).next() for _ in range(1)]
+    seq = lambda seed: [n.next() for n in [SteeringNoise(on, seed, 0.1)] for _ in range(300)]  # noqa: E731
+    assert seq(3) == seq(3) and seq(3) != seq(4) and a
+    values = np.array(seq(3))
+    assert (values != 0).any() and (values == 0).any() and np.abs(values).max() <= on.noise_steer
+    # a burst is one constant offset lasting noise_burst_s (0.5 .. 1.5 s: 5 .. 15 steps)
+    runs = np.split(values, np.flatnonzero(np.diff(values)) + 1)
+    lengths = [len(r) for r in runs[:-1] if r[0] != 0]  # the last run may be cut by the sequence's end
+    assert lengths and min(lengths) >= 5 and max(lengths) <= 15, lengths

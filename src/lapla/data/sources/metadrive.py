@@ -299,8 +299,7 @@ def _episode(job: tuple[int, str], params, layout: Layout, cameras: list[CameraS
     keys, polygons, facts = run_episode(_ENV, seed, params, _RIG, layout.dt)
     counts["episodes"] += 1
     counts["episodes_recovery"] += int(facts["recovery"])
-    if facts["crashed"]:
-        counts["episodes_cut_crash"] += 1
+    counts["episodes_cut_crash"] += int(facts["crashed"])
     scene_id = f"map{seed}"
     if len(keys) < 2:
         return [], None, counts
