@@ -34,6 +34,7 @@ class BackboneParams(Section):
     vq_pretrain_steps: NonNegInt = 60  # reconstruction steps of the tiny image tokenizer (0: random)
     vq_pretrain_batch: int = Field(8, ge=1, le=1024)
     vq_pretrain_lr: float = Field(2e-3, gt=0, le=1)
+    vq_rare_power: float = Field(0.0, ge=0, le=2)  # pretraining MSE weighted by colour rarity^-power (0: plain)
 
     @model_validator(mode="after")
     def _check(self):

@@ -62,7 +62,8 @@ def build_tiny(params, texts: list[str], pixels: torch.Tensor | None, log=print)
     model = Emu3ForConditionalGeneration(tiny_config(params, tokenizer))
     if pixels is not None and params.vq_pretrain_steps:
         stats = pretrain_image_tokenizer(model.model.vqmodel, pixels, params.vq_pretrain_steps,
-                                         params.vq_pretrain_batch, params.vq_pretrain_lr, params.seed)
+                                         params.vq_pretrain_batch, params.vq_pretrain_lr, params.seed,
+                                         params.vq_rare_power)
         log(f"finetune: image tokenizer pretrained {params.vq_pretrain_steps} steps in {stats['seconds']:.0f} s: "
             f"recon MSE {stats['recon_first']:.3f} -> {stats['recon_last']:.3f}, codes used {stats['codes_used']}")
         model.lapla_vq_stats = stats
@@ -88,9 +89,24 @@ def _vq_forward(vq, x: torch.Tensor):
     return rec.reshape(x.shape), vq_loss, idx, flat
 
 
-def pretrain_image_tokenizer(vq, pixels: torch.Tensor, steps: int, batch: int, lr: float, seed: int) -> dict:
-    """A few hundred reconstruction steps (MSE + VQ losses, straight-through codes, codebook
-    initialised from encoder outputs and dead codes revived every 25 steps)."""
+def rarity_weights(x: torch.Tensor, power: float) -> torch.Tensor:
+    """(B, 1, S, S) per-pixel weights, mean 1: the inverse frequency, to ``power``, of each pixel's
+    colour (4 levels per channel) in the batch. Small, rare things (vehicles, lane lines) would
+    otherwise cost a plain MSE almost nothing, and the tokens would drop them."""
+    if power == 0:
+        return torch.ones_like(x[:, :1])
+    bins = ((x.detach() + 1.0) * 1.9999).clamp(0, 3.999).long()  # [-1, 1] -> 0..3
+    code = bins[:, 0] * 16 + bins[:, 1] * 4 + bins[:, 2]
+    freq = torch.bincount(code.flatten(), minlength=64).float() / code.numel()
+    w = freq[code].clamp(min=1e-4).pow(-power)
+    return (w / w.mean())[:, None]
+
+
+def pretrain_image_tokenizer(vq, pixels: torch.Tensor, steps: int, batch: int, lr: float, seed: int,
+                             rare_power: float = 0.0) -> dict:
+    """A few hundred reconstruction steps (MSE weighted by :func:`rarity_weights` + VQ losses,
+    straight-through codes, codebook initialised from encoder outputs and dead codes revived every
+    25 steps)."""
     g = torch.Generator().manual_seed(seed)
     start = time.perf_counter()
     vq.train()
@@ -105,7 +121,7 @@ def pretrain_image_tokenizer(vq, pixels: torch.Tensor, steps: int, batch: int, l
                 _, _, _, flat = _vq_forward(vq, x)
                 book.copy_(flat[torch.randint(len(flat), (book.shape[0],), generator=g)])
         rec, vq_loss, idx, flat = _vq_forward(vq, x)
-        recon = F.mse_loss(rec, x)
+        recon = (rarity_weights(x, rare_power) * (rec - x).pow(2)).mean()
         opt.zero_grad(set_to_none=True)
         (recon + vq_loss).backward()
         opt.step()
