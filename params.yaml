@@ -24,15 +24,15 @@ extract:
     image_width: 128
     image_height: 128
   cameras:                         # pinhole cameras in the ego frame (x forward, y left, z up)
-    - {name: CAM_FRONT, fov_deg: 70, x: 1.5, y: 0.0, z: 1.5, yaw_deg: 0, pitch_deg: 5}
-    - {name: CAM_FRONT_LEFT, fov_deg: 70, x: 1.3, y: 0.5, z: 1.5, yaw_deg: 55, pitch_deg: 5}
-    - {name: CAM_FRONT_RIGHT, fov_deg: 70, x: 1.3, y: -0.5, z: 1.5, yaw_deg: -55, pitch_deg: 5}
-    - {name: CAM_BACK, fov_deg: 110, x: -1.0, y: 0.0, z: 1.5, yaw_deg: 180, pitch_deg: 5}
+    - {name: CAM_FRONT, fov_deg: 70, x: 1.5, y: 0.0, z: 1.5, yaw_deg: 0, pitch_deg: 12}
+    - {name: CAM_FRONT_LEFT, fov_deg: 70, x: 1.3, y: 0.5, z: 1.5, yaw_deg: 55, pitch_deg: 12}
+    - {name: CAM_FRONT_RIGHT, fov_deg: 70, x: 1.3, y: -0.5, z: 1.5, yaw_deg: -55, pitch_deg: 12}
+    - {name: CAM_BACK, fov_deg: 110, x: -1.0, y: 0.0, z: 1.5, yaw_deg: 180, pitch_deg: 12}
   metadrive:
-    train_maps: 30
-    val_maps: 6
+    train_maps: 60
+    val_maps: 8
     start_seed: 1000
-    episode_seconds: 30
+    episode_seconds: 40
     map_blocks: 4
     traffic_density: 0.2
     lane_line_width: 0.15
@@ -110,12 +110,13 @@ vla:                               # the LaPla VLA fine-tuning (finetune stage);
     hidden_size: 64
     num_layers: 2
     image_size: 48
-    vq_pretrain_steps: 60
+    vq_pretrain_steps: 200
+    vq_rare_power: 1.0             # the tiny image tokenizer's MSE weighted by colour rarity: keeps vehicles (README)
   lora:
     r: 8
     alpha: 16.0
   train:
-    steps: 240
+    steps: 2000
     batch_size: 8
     lr: 0.005
     lora_lr: 0.002                 # tune: lora

@@ -67,19 +67,20 @@ def main(argv: list[str] | None = None) -> int:
                   f"{getattr(lay, key)}: re-run extract", file=sys.stderr)
             return 2
     reports = Path(base.reports_dir) / stage
+    seed = base.seed if params.seed is None else params.seed  # vla.seed: seeds of one setting (dvc exp run -S)
     from lapla.distributed.env import broadcast_object, init_process_group, is_rank_zero
 
     init_process_group(device)  # when launched externally: every rank, before rank 0 opens the run
     if not is_rank_zero():  # train only: rank 0 alone opens the MLflow run and writes outs and reports
         run_id = broadcast_object(None)
         logger = MLFlowLogger(run_id=run_id, tracking_uri=tracking_uri(base.tracking_uri)) if run_id else None
-        fit_vla(params, layout, freeze.output, base.seed, logger=logger, accelerator=device)
+        fit_vla(params, layout, freeze.output, seed, logger=logger, accelerator=device)
         return 0
     with stage_run(stage, base, {"base": base.model_dump(), "extract.layout": lay.model_dump(),
                                  "freeze.output": freeze.output, "vla": params.model_dump()}) as run:
         broadcast_object(run.info.run_id)
         logger = lightning_logger(run)  # async + buffered: a tracking outage never stops training
-        result = fit_vla(params, layout, freeze.output, base.seed, logger=logger, accelerator=device)
+        result = fit_vla(params, layout, freeze.output, seed, logger=logger, accelerator=device)
         counts = result["counts"]
         mlflow.log_params({f"vla.parameters.{k}": v for k, v in counts.items()})
         metrics = {**camera_check(result, params, layout), "trainable_parameters": counts["trainable"],

@@ -75,6 +75,7 @@ class Params(Section):
     """The LaPla VLA and its fine-tuning (paper Sec. "Unified VLA Framework")."""
 
     variant: Literal["M3", "M3_no_vqa", "M2", "M1", "ar_tokens"] = "M3"
+    seed: NonNegInt | None = None  # the training seed (heads, order of batches); null = base.seed
     data: str = "data/extract"
     checkpoints: str = "models/finetune"  # a DVC persist out: `last.ckpt` resumes a killed run
     output: str = "models/planner"
