@@ -87,6 +87,14 @@ def main(argv: list[str] | None = None) -> int:
                    "backbone_parameters": counts["backbone"], "train_seconds": result["train_seconds"],
                    "backbone_seconds": result["backbone_seconds"], "global_step": result["global_step"],
                    "resumed": result["resumed"], "world_size": result["world_size"]}
+        if params.variant == "ar_tokens":  # what each candidate action vocabulary costs by itself
+            from lapla.vla.ar_tokens import fit_vocabulary, vocabulary_ade
+
+            for corpus in ("prior", "frames"):
+                book = (result["model"].codebook.numpy() if corpus == params.kdisk_corpus else
+                        fit_vocabulary(result["train_enc"], params.kdisk_size, seed, corpus,
+                                       str(Path(params.data) / "trajectories"), layout))
+                metrics[f"vocabulary/{corpus}/ade_val_m"] = vocabulary_ade(book, result["val_enc"])
         export_planner(result, params, layout, params.output, metrics)
         metrics["planner_mb"] = sum(p.stat().st_size for p in Path(params.output).rglob("*") if p.is_file()) / 2**20
         metrics["checkpoint_mb"] = (Path(params.checkpoints) / "last.ckpt").stat().st_size / 2**20

@@ -226,3 +226,22 @@ def test_route_tokens_precede_the_instruction_and_steer_decoding(env):
         a = model.generate(batch)["logits"][:, 0]
         b = model.generate(dict(batch, route=batch["route"] + torch.tensor([0.0, 10.0])))["logits"][:, 0]
     assert not torch.allclose(a, b)
+
+
+def test_vocabularies_of_both_corpora_and_their_reconstruction_ade(env):
+    from lapla.vla.ar_tokens import fit_vocabulary, vocabulary_ade
+
+    result = env["result"]
+    corpus = str(env["data"] / "trajectories")
+    ades = {}
+    for name in ("prior", "frames"):
+        for size in (2, 16):
+            book = fit_vocabulary(result["train_enc"], size, 0, name, corpus, env["layout"])
+            assert book.ndim == 2 and book.shape[1] == 3 and 1 <= len(book) <= size
+            ades[name, size] = vocabulary_ade(book, result["val_enc"])
+            assert np.isfinite(ades[name, size]) and ades[name, size] >= 0
+    assert ades["frames", 16] < ades["frames", 2] and ades["prior", 16] < ades["prior", 2]
+    # the trained model's vocabulary is the configured corpus's (vla.kdisk_corpus, default prior)
+    assert env["params"].kdisk_corpus == "prior"
+    book = fit_vocabulary(result["train_enc"], env["params"].kdisk_size, 0, "prior", corpus, env["layout"])
+    np.testing.assert_allclose(result["model"].codebook.numpy(), book, atol=1e-6)

@@ -19,7 +19,7 @@ TINY_VLA = {  # the paper's training recipe (LoRA, Best-of-N); the defaults' (fu
 
 
 def write_dataset(root: Path, factory, n_train: int = 8, n_val: int = 4) -> Path:
-    from lapla.data.shards import FrameShardWriter, write_manifest
+    from lapla.data.shards import FrameShardWriter, write_manifest, write_trajectories
 
     for split, n in (("train", n_train), ("val", n_val)):
         w = FrameShardWriter(root / "frames" / split, factory.layout, shard_frames=64)
@@ -30,8 +30,22 @@ def write_dataset(root: Path, factory, n_train: int = 8, n_val: int = 4) -> Path
             f.ego_history[-1] = 0.0
             w.write(f)
         w.flush()
+    write_trajectories(root / "trajectories" / "synthetic.parquet", corpus_rows(factory.layout.dt))
     write_manifest(root, {"frames": n_train + n_val})
     return root
+
+
+def corpus_rows(dt: float, n: int = 6, steps: int = 30) -> list[dict]:
+    """A few gently curving trajectories at ``dt`` for the trajectory corpus (train and val)."""
+    rng = np.random.default_rng(5)
+    rows = []
+    for i in range(n):
+        yaw = np.cumsum(rng.normal(0, 0.05, steps))
+        speed = rng.uniform(3, 12)
+        xy = np.cumsum(np.c_[np.cos(yaw), np.sin(yaw)] * speed * dt, axis=0)
+        rows.append({"trajectory_id": f"synthetic/{i}", "source": "synthetic", "split": "val" if i == n - 1 else "train",
+                     "kind": "driving", "dt": float(dt), "poses": np.c_[xy, yaw].astype(np.float32).tolist()})
+    return rows
 
 
 def write_prior(root: Path) -> Path:

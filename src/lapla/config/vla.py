@@ -94,6 +94,8 @@ class Params(Section):
                         "obey the traffic rules, and keep the trajectory kinematically feasible.")
     hidden_mult: int = Field(2, ge=1, le=16)  # width of phi_hist / phi_fut / the M1 head, x hidden
     kdisk_size: int = Field(128, ge=2, le=65536)  # ar_tokens: action vocabulary
+    kdisk_corpus: Literal["prior", "frames"] = "prior"  # ar_tokens: K-Disk fitted on the prior's training
+    # corpus (the trajectory corpus: the same data as LaPla's prior) or on the train frames' futures
     strategy: Literal["auto", "ddp", "deepspeed"] = "auto"  # auto: CPU, DDP over gloo when devices > 1
     zero_stage: Literal[2, 3] = 2  # deepspeed: ZeRO stage (on CPU: lapla.distributed.DeepSpeedCPUStrategy)
     devices: PosInt = 1

@@ -74,12 +74,36 @@ def fit_codebook(future_poses: np.ndarray, size: int, seed: int = 0, valid: np.n
     return kdisk.fit_kdisk(motions.reshape(-1, 3), size, seed=seed)
 
 
-def fit_train_codebook(train_enc, size: int, seed: int) -> np.ndarray:
-    """The codebook of the train split's encoded frames (``lapla.vla.data.Encoded``), made current
-    for the next :class:`ARTokensModel`."""
-    codebook = fit_codebook(train_enc.future.numpy(), size, seed=seed, valid=train_enc.future_valid.numpy())
+def fit_train_codebook(train_enc, size: int, seed: int, corpus: str = "frames", corpus_dir: str | None = None,
+                       layout=None) -> np.ndarray:
+    """:func:`fit_vocabulary`, made current for the next :class:`ARTokensModel`."""
+    codebook = fit_vocabulary(train_enc, size, seed, corpus, corpus_dir, layout)
     set_codebook(codebook)
     return codebook
+
+
+def fit_vocabulary(train_enc, size: int, seed: int, corpus: str = "frames", corpus_dir: str | None = None,
+                   layout=None) -> np.ndarray:
+    """The action vocabulary: K-Disk on the local motions of the train split's frame futures
+    (``corpus = "frames"``), or of the prior's training windows (``"prior"``: the train split of
+    the trajectory corpus under ``corpus_dir``, cut as the prior cuts them, ``layout``'s P, F, dt)."""
+    if corpus == "prior":
+        from lapla.prior.data import load_windows
+
+        windows = load_windows(corpus_dir, layout.history_steps, layout.future_steps, layout.dt, "train").numpy()
+        motions = kdisk.local_motions(windows[:, layout.history_steps :].astype(np.float64))
+        return kdisk.fit_kdisk(motions.reshape(-1, 3), size, seed=seed)
+    return fit_codebook(train_enc.future.numpy(), size, seed=seed, valid=train_enc.future_valid.numpy())
+
+
+def vocabulary_ade(codebook: np.ndarray, enc) -> float:
+    """Mean displacement (m) between the frames' futures and their tokenised-then-decoded
+    versions (``lapla.vla.data.Encoded``; valid steps): what the vocabulary alone costs."""
+    fut = enc.future.numpy().astype(np.float64)
+    rec = decode_codes(encode_codes(fut, codebook), codebook)
+    err = np.linalg.norm(rec[..., :2] - fut[..., :2], axis=-1)
+    valid = enc.future_valid.numpy()
+    return float(err[valid].mean()) if valid.any() else float("nan")
 
 
 def set_codebook(codebook: np.ndarray) -> None:

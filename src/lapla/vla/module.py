@@ -356,9 +356,12 @@ def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(
     train_enc, val_enc = encode_rows(train_rows, *args), encode_rows(val_rows, *args)
     del train_rows
     if params.variant == "ar_tokens":  # the action vocabulary: K-Disk on the train split's local motions
-        from lapla.vla.ar_tokens import fit_train_codebook
+        from lapla.vla.ar_tokens import fit_train_codebook, vocabulary_ade
 
-        fit_train_codebook(train_enc, params.kdisk_size, seed)
+        codebook = fit_train_codebook(train_enc, params.kdisk_size, seed, params.kdisk_corpus,
+                                      str(Path(params.data) / "trajectories"), layout)
+        log(f"finetune: ar_tokens vocabulary: {len(codebook)} K-Disk tokens fitted on the {params.kdisk_corpus} "
+            f"corpus; reconstruction ADE on val {vocabulary_ade(codebook, val_enc):.3f} m")
     model, module = build_module(params, layout, backbone, tok, prior, train_enc.visual_ids.shape[1], seed, config)
     counts = model.parameter_counts()
     log(f"finetune: {params.variant}: backbone {counts['backbone']:,} parameters (tune: {params.tune}), trainable "
@@ -386,7 +389,7 @@ def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(
         model.float()
     return {"model": model, "module": module, "tokenizer": tok, "backbone_dir": bdir, "backbone_spec": bspec,
             "prior_path": prior_path, "prior": prior, "config": config, "config_hash": chash,
-            "val_enc": val_enc, "val_rows": val_rows, "datamodule": dm, "counts": counts,
+            "train_enc": train_enc, "val_enc": val_enc, "val_rows": val_rows, "datamodule": dm, "counts": counts,
             "train_seconds": train_seconds, "backbone_seconds": t_backbone, "resumed": resume is not None,
             "global_step": trainer.global_step, "world_size": trainer.world_size,
             "callback_metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
