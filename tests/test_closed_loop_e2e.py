@@ -141,3 +141,27 @@ def test_expert_reproduces_the_versioned_route():
     assert r.summary["success"] and r.summary["finished"]
     assert r.summary["progress_m"] == pytest.approx(first.route_m, abs=1.0)
     assert np.isfinite(r.summary["jerk"])
+
+
+def test_lapla_eval_closed_scores_rows_on_any_scenario_file(project):
+    """`lapla eval closed` (tuning on other scenario files): the planner and the expert on the
+    fixture's file, two shards at once, rows identical to the stage's."""
+    from lapla.closed_loop.shard import read_rows
+
+    root, out = project["root"], project["root"] / "tune"
+    proc = run(root, project["env"], "-m", "lapla.cli", "eval", "closed", "--planner", f"lapla={project['planner']}",
+               "--planner", "expert", "--scenarios", str(root / "scenarios.yaml"), "--output", str(out))
+    log = finish(proc)
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["rows"]) == {"lapla", "expert"} and f"lapla: SR" in log
+    assert all(r["scenarios"] == 2 for r in summary["rows"].values())
+    stage = {r["scenario"]: r for r in read_rows(root / "reports" / "eval_closed" / "shards" / "lapla-0" / "scenarios.csv")}
+    mine = {r["scenario"]: r for r in read_rows(out / "lapla" / "scenarios.csv")}
+    assert set(mine) == {"s0", "s1"}
+    for sid, r in mine.items():  # deterministic: the same rollouts as the stage's
+        assert r["progress_m"] == pytest.approx(stage[sid]["progress_m"], abs=1e-6)
+        assert r["success"] == stage[sid]["success"]
+    bad = run(root, project["env"], "-m", "lapla.cli", "eval", "closed", "--planner", "nope", "--scenarios",
+              str(root / "scenarios.yaml"), "--output", str(out))
+    _, err = bad.communicate(timeout=120)
+    assert bad.returncode == 2 and "expected ROW=PATH" in err
