@@ -214,7 +214,7 @@ def test_fresh_process_loads_the_champion(project, client):
     local = Planner.load(project["root"] / "models" / "planner").plan(observation(example))
     assert np.asarray(got["plan"]).shape == (6, 3) and tuple(got["cands"]) == (4, 6, 3)
     np.testing.assert_allclose(got["plan"], local["plan"], atol=1e-5)
-    assert got["inputs"] == ["images", "ego_history", "command", "history_valid"]
+    assert got["inputs"] == ["images", "ego_history", "command", "history_valid", "route"]
     served = resolve_planner("models:/lapla-planner@champion")
     assert artifact_digest(served) == project["digest"]
 
