@@ -16,7 +16,7 @@ REPO = Path(__file__).resolve().parents[1]
 PARAMS_PATH = REPO / "params.yaml"
 
 # The shrink every end-to-end test runs on: two tiny maps (one train, one val), a short corpus.
-TINY_METADRIVE = {"train_maps": 1, "val_maps": 1, "episode_seconds": 8, "map_blocks": 2}
+TINY_METADRIVE = {"train_maps": 1, "val_maps": 1, "episode_seconds": 8, "map_blocks": 2, "recovery_share": 0.0}
 TINY_BICYCLE = {"trajectories": 50}
 
 
