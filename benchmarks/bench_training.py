@@ -62,7 +62,8 @@ def synthetic_rows(layout, n: int, seed: int = 0) -> list[dict]:
                      "ego_history": hist.ravel().tolist(), "history_valid": [True] * p,
                      "ego_future": fut.ravel().tolist(), "future_valid": [True] * f, "command": command,
                      "vqa": [{"question": q, "answer": a} for q, a in templated_vqa(agents, command, speed)],
-                     "speed": speed})
+                     "speed": speed, "route": np.c_[5.0 * np.arange(1, 13), np.zeros(12)].ravel().tolist(),
+                     "route_valid": True})
     return rows
 
 

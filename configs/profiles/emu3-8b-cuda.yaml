@@ -20,6 +20,9 @@ prior:
     steps: 20000
     batch_size: 1024
 vla:                               # settings chosen from docs/memory-plan.md (80 GiB H100/A100)
+  tune: lora                       # the paper's recipe on a real checkpoint (the embedded default tunes it all)
+  deterministic: false             # nuScenes open loop: Best-of-N, N = 20 with the oracle row (the paper's)
+  route_tokens: 0                  # nuScenes frames carry no route: the paper's command only
   strategy: deepspeed
   zero_stage: 2                    # LoRA: the frozen bf16 backbone (16.3 GiB) fits replicated
   devices: 8                       # processes per node
