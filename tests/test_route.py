@@ -113,3 +113,34 @@ def test_extract_labels_equal_what_the_server_derives():
         assert valid and session.route_valid
         assert COMMANDS[command] == session.command
         np.testing.assert_array_equal(points, session.route_points)
+
+
+def test_input_checks_see_a_planner_that_follows_the_route_and_one_that_ignores_it():
+    """eval_open's conditioning checks (lapla.eval.run_open.input_checks) move with the planner's
+    use of the route and the command, and stay at zero for a planner that reads neither."""
+    from types import SimpleNamespace
+
+    from lapla.eval.run_open import input_checks
+
+    class Follows:  # plans along its route; the command shifts the plan sideways
+        params = SimpleNamespace(route_tokens=8)
+
+        def plan(self, obs):
+            xy = np.asarray(obs["route"], np.float32)[:6] + np.float32([0, [0.5, 0.0, -0.5][int(obs["command"])]])
+            return {"plan": np.c_[xy, np.zeros(6, np.float32)]}
+
+    class Ignores(Follows):
+        def plan(self, obs):
+            return {"plan": np.zeros((6, 3), np.float32)}
+
+    frames = []
+    for lateral in (-8.0, 0.0, 8.0):
+        route = np.c_[5.0 * np.arange(1, 13), lateral * (np.arange(1, 13) / 6.0) ** 2].astype(np.float32)
+        frames.append(SimpleNamespace(images=[], ego_history=np.zeros((5, 3)), history_valid=np.ones(5, bool),
+                                      command=1, route=route, route_valid=True, speed=8.0))
+    for planner, moves in ((Follows(), True), (Ignores(), False)):
+        plan = np.stack([planner.plan({"route": f.route, "command": f.command})["plan"][:, :2] for f in frames])
+        out = input_checks(planner, frames, plan)
+        assert (out["command_swap_plan_change_m"] > 0.4) == moves
+        assert (out["route_mirror_plan_change_m"] > 1.0) == moves
+        assert out["route_mirror_follows_share"] == (1.0 if moves else 0.0)

@@ -37,20 +37,18 @@ import numpy as np
 from lapla.closed_loop import metrics
 from lapla.closed_loop.controller import Controller, Gains
 from lapla.data.route import HARNESS_AHEAD_M, route_waypoints
+from lapla.data.sources.metadrive import route_polyline
 
 SIM_HZ = 10
 SIM_DT = 1.0 / SIM_HZ
 AGENT_RANGE_M = 75.0  # traffic further away is neither drawn nor scored
-# Route waypoints sent to the server: lapla.data.route.route_waypoints (the function that labelled
-# the training frames): every 5 m from 5 to 150 m along the route, shifted through the ego.
-ROUTE_AHEAD_M = HARNESS_AHEAD_M
 
 @dataclass(frozen=True)
 class RuntimeSettings:
     warmup_s: float = 2.0
     replan_hz: float = 2.0
     gains: Gains = Gains()
-    route_ahead_m: tuple[float, ...] = ROUTE_AHEAD_M
+    route_ahead_m: tuple[float, ...] = HARNESS_AHEAD_M  # route waypoints sent to the server (lapla.data.route)
     gif: bool = False
     gif_every: int = 2  # a GIF frame every this many steps
     lane_line_width: float = 0.15
@@ -104,12 +102,6 @@ def make_env(scenario, steps: int):
         use_render=False, agent_policy=_handover_policy(), start_seed=scenario.map_seed, num_scenarios=1,
         traffic_density=scenario.traffic_density, map=scenario.map, horizon=steps + 10, out_of_road_done=False,
         crash_vehicle_done=False, crash_object_done=False, crash_human_done=False, log_level=50))
-
-
-def route_polyline(env, spacing: float = 1.0) -> np.ndarray:
-    from lapla.data.sources.metadrive import route_polyline as polyline
-
-    return polyline(env, spacing)
 
 
 def traffic_boxes(env) -> np.ndarray:

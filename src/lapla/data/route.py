@@ -26,9 +26,9 @@ ROUTE_SPACING_M = 5.0
 ROUTE_POINTS = 12  # 5 .. 60 m ahead
 COMMAND_AHEAD_M = 30.0  # about the 3 s horizon at urban speed
 COMMAND_LATERAL_M = 2.5
+COMMAND_INDEX = int(round(COMMAND_AHEAD_M / ROUTE_SPACING_M)) - 1  # the route point that sets the command
 HARNESS_AHEAD_M = tuple(float(d) for d in range(5, 151, 5))
 ROUTE_SEARCH_BACK_M, ROUTE_SEARCH_AHEAD_M = 2.0, 25.0
-COMMAND_IDS = {"left": 0, "straight": 1, "right": 2}
 
 
 class Route:
@@ -36,7 +36,7 @@ class Route:
 
     def __init__(self, points: np.ndarray):
         pts = np.asarray(points, np.float64).reshape(-1, 2)
-        keep = np.r_[True, np.hypot(*np.diff(pts, axis=0).T) > 1e-6]
+        keep = np.r_[True, np.hypot(*np.diff(pts, axis=0).T) > 1e-6] if len(pts) else np.zeros(0, bool)
         self.points = pts[keep]
         if len(self.points) < 2:
             raise ValueError("a route needs at least two distinct points")
@@ -85,25 +85,26 @@ def route_points(waypoints_rig) -> tuple[np.ndarray, bool]:
     if len(wp) and wp[0, 0] > 0.0:  # a route that starts ahead of the ego: it starts at the ego
         wp = np.vstack([[0.0, 0.0], wp])
     try:
-        if len(wp) < 2:
-            raise ValueError("fewer than two waypoints")
         route = Route(wp)
-    except ValueError:
+    except ValueError:  # fewer than two distinct points
         return np.zeros((ROUTE_POINTS, 2), np.float32), False
     s, _ = route.project((0.0, 0.0))
     stations = ROUTE_SPACING_M * np.arange(1, ROUTE_POINTS + 1)
     return route.ahead(s, stations, extend=True).astype(np.float32), True
 
 
-def command_from_route(waypoints_rig) -> str | None:
-    """left / straight / right from the route's lateral offset ``COMMAND_AHEAD_M`` ahead (see the
-    module docstring), or None when the route has fewer than two finite waypoints."""
-    points, ok = route_points(waypoints_rig)
-    if not ok:
+def command_from_points(points: np.ndarray, valid: bool) -> str | None:
+    """left / straight / right from :func:`route_points`' lateral offset ``COMMAND_AHEAD_M`` ahead
+    (see the module docstring), or None for an invalid route."""
+    if not valid:
         return None
-    k = int(round(COMMAND_AHEAD_M / ROUTE_SPACING_M)) - 1
-    lateral = float(points[k, 1])
+    lateral = float(points[COMMAND_INDEX, 1])
     return "left" if lateral > COMMAND_LATERAL_M else "right" if lateral < -COMMAND_LATERAL_M else "straight"
+
+
+def command_from_route(waypoints_rig) -> str | None:
+    """:func:`command_from_points` of a route's waypoints."""
+    return command_from_points(*route_points(waypoints_rig))
 
 
 def route_waypoints(route: Route, s: float, pose, ahead_m=HARNESS_AHEAD_M) -> np.ndarray:

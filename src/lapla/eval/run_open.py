@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lapla.data.route import COMMAND_INDEX
 from lapla.data.schema import COMMANDS, Frame
 from lapla.data.shards import iter_frames, read_layout
 from lapla.eval import baselines, open_loop, plots, tables
@@ -57,9 +58,10 @@ def input_checks(planner, val: list[Frame], plan: np.ndarray) -> dict:
         mirrored = np.stack([planner.plan({**observation(val[i]), "route": val[i].route * np.float32([1, -1])})["plan"][:, :2]
                              for i in routed])
         out["route_mirror_plan_change_m"] = float(np.linalg.norm(plan[routed] - mirrored, axis=-1).mean())
-        bent = np.array([abs(val[i].route[5, 1]) > 2.0 for i in routed])  # the route bends by 30 m ahead
+        lateral = np.array([val[i].route[COMMAND_INDEX, 1] for i in routed])  # at the command's distance
+        bent = np.abs(lateral) > 2.0
         if bent.any():
-            lateral = np.array([val[i].route[5, 1] for i in routed])[bent]
+            lateral = lateral[bent]
             moved = mirrored[bent, -1, 1] - plan[routed][bent, -1, 1]
             out["route_mirror_follows_share"] = float(np.mean(np.sign(moved) == -np.sign(lateral)))
     return out

@@ -17,7 +17,7 @@ Observation, for a drive at ``time_now_us`` (dt = the planner's ``layout.dt``, 0
   pose)``), linearly interpolated (heading unwrapped) from the submitted poses and transformed
   into the ego frame at ``t_cur`` (the last row is (0, 0, 0)); poses before the first submitted
   one are marked invalid;
-* command and route points: from the latest route, by :func:`lapla.data.route.command_from_route`
+* command and route points: from the latest route, by :func:`lapla.data.route.command_from_points`
   and :func:`lapla.data.route.route_points`, the functions that labelled the training frames
   (a route with fewer than two finite waypoints keeps the previous command and route; "straight"
   and no route before any route: ``route_valid`` false).
@@ -42,7 +42,7 @@ import numpy as np
 
 from lapla.data.bev import to_ego_frame, wrap_angle
 from lapla.data.images import decode_image
-from lapla.data.route import command_from_route, route_points  # noqa: F401 (re-exported)
+from lapla.data.route import command_from_points, route_points
 from lapla.data.schema import COMMANDS
 
 
@@ -339,10 +339,10 @@ class DriveSession:
                 raise InvalidRequest(f"out-of-order route: timestamp {timestamp_us} is before the previous "
                                      f"route's {self.route_time_us}")
             self.route, self.route_time_us = wp, int(timestamp_us)
-            command = command_from_route(wp)
-            if command is not None:
-                self.command = command
-                self.route_points, self.route_valid = route_points(wp)
+            points, valid = route_points(wp)
+            if valid:
+                self.command = command_from_points(points, valid)
+                self.route_points, self.route_valid = points, valid
 
     def set_ground_truth(self, trajectory_rig: np.ndarray, timestamp_us: int) -> None:
         """The recording's ground-truth trajectory (rig frame), kept for debugging; the planner never

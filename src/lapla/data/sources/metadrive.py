@@ -38,8 +38,8 @@ from tqdm import tqdm
 from lapla.data import bev
 from lapla.data.camera_rig import CameraRig, CameraSpec, GroundMap
 from lapla.data.images import encode_png
-from lapla.data.route import COMMAND_IDS, Route, command_from_route, route_points, route_waypoints
-from lapla.data.schema import CATEGORY_VEHICLE, Frame, Layout
+from lapla.data.route import Route, command_from_points, route_points, route_waypoints
+from lapla.data.schema import CATEGORY_VEHICLE, COMMANDS, Frame, Layout
 from lapla.data.vqa import templated_vqa
 
 SIM_STEP = 0.1  # seconds per env.step: physics_world_step_size 0.02 x decision_repeat 5
@@ -98,9 +98,8 @@ def route_polyline(env, spacing: float = 1.0) -> np.ndarray:
 def route_at(route: Route, s: float, pose) -> tuple[int, np.ndarray, bool]:
     """(command id, route points, valid) at progress ``s`` and world ``pose``: what `lapla serve`
     derives from the waypoints the closed-loop harness submits there."""
-    waypoints = route_waypoints(route, s, pose)
-    points, ok = route_points(waypoints)
-    return COMMAND_IDS[command_from_route(waypoints) or "straight"], points, ok
+    points, ok = route_points(route_waypoints(route, s, pose))
+    return COMMANDS.index(command_from_points(points, ok) or "straight"), points, ok
 
 
 class SteeringNoise:
