@@ -155,6 +155,8 @@ eval_closed:                       # closed loop: MetaDrive + rig, the planner t
     integral_limit: 3.0
     speed_preview_s: 0.3
     stop_speed: 0.3
+    track: path                    # path: follow the plan's positions; pose: also its yaws (AlpaSim's controllers do)
+    heading_gain: 0.5              # pose only: steering += heading_gain * wrap(plan yaw - ego yaw), rad/rad
   gif_scenarios: [cl_000, cl_001, cl_002]
   gif_every: 2
   server_timeout_s: 30.0

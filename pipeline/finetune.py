@@ -83,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
         result = fit_vla(params, layout, freeze.output, seed, logger=logger, accelerator=device)
         counts = result["counts"]
         mlflow.log_params({f"vla.parameters.{k}": v for k, v in counts.items()})
+        if result["checkpoint_rejected"]:  # a last.ckpt that did not load safely was set aside
+            mlflow.set_tag("lapla.checkpoint.rejected", result["checkpoint_rejected"])
         metrics = {**camera_check(result, params, layout), "trainable_parameters": counts["trainable"],
                    "backbone_parameters": counts["backbone"], "train_seconds": result["train_seconds"],
                    "backbone_seconds": result["backbone_seconds"], "global_step": result["global_step"],

@@ -54,11 +54,13 @@ def main(argv: list[str]) -> int:
             recon = train.reconstruct_poses(module.model, spiral).numpy()
         metrics["usage"] = sum(metrics[f"usage_l{i}"] for i in range(len(sizes))) / len(sizes)
         mlflow.log_metrics({f"quantizer/{k}": float(v) for k, v in metrics.items()})
+        seconds = metrics.pop("train_seconds")  # run history stays in the MLflow run: same inputs, same result.json
         result = {"method": method, "size_index": size_index, "codebook_sizes": sizes, "metrics": metrics,
                   "spiral": {"truth": spiral[:, :2].tolist(), "reconstruction": recon.tolist()}}
         with atomic_file(out / "result.json") as f:
             json.dump(result, f, indent=1)
-    print(f"quantizer {name} {sizes}: ADE {metrics['ade']:.4f} m, FDE {metrics['fde']:.4f} m, usage {metrics['usage']:.1f} %")
+    print(f"quantizer {name} {sizes}: ADE {metrics['ade']:.4f} m, FDE {metrics['fde']:.4f} m, usage {metrics['usage']:.1f} %, "
+          f"{seconds:.0f} s")
     return 0
 
 

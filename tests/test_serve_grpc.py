@@ -89,6 +89,18 @@ def ready_session(client, planner, uuid, offset=(0.0, 0.0), yaw0=0.0, route_y=0.
     return T0 + (steps - 1) * DT_US
 
 
+def png_header(width: int, height: int) -> bytes:
+    """A PNG whose header declares ``width`` x ``height`` pixels (and holds no pixel data)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IEND", b"")
+
+
 def code_of(call) -> grpc.StatusCode:
     with pytest.raises(grpc.RpcError) as e:
         call()
@@ -224,6 +236,20 @@ def test_bad_requests_get_status_codes_and_the_server_stays_up(client, stub, pla
         "oversized message": (lambda: client.submit_images("bad", {"CAM_A": huge}, T0 + 20, T0 + 30),
                               grpc.StatusCode.RESOURCE_EXHAUSTED),
     }
+    beyond = 2**64 - 1  # fixed64 on the wire, beyond int64 inside
+    vast = CameraInfo("CAM_A", 4294967295, 4294967295, 1.0, 1.0, 0.0, 0.0)
+    cases.update({
+        "frame time beyond int64": (lambda: client.submit_images("bad", {"CAM_A": png}, 0, beyond), grpc.StatusCode.INVALID_ARGUMENT),
+        "pose time beyond int64": (lambda: client.submit_egomotion("bad", [(beyond, 0, 0, 0, 0)]), grpc.StatusCode.INVALID_ARGUMENT),
+        "route time beyond int64": (lambda: client.submit_route("bad", np.zeros((1, 3)), beyond), grpc.StatusCode.INVALID_ARGUMENT),
+        "drive time beyond int64": (lambda: client.drive("bad", beyond), grpc.StatusCode.INVALID_ARGUMENT),
+        "camera of 2^32 - 1 px a side": (lambda: client.start_session("vast", cameras=[vast] + cameras(planner)[1:]),
+                                         grpc.StatusCode.INVALID_ARGUMENT),
+        "decompression bomb header": (lambda: client.submit_images("bad", {"CAM_A": png_header(20_000, 20_000)}, T0 + 20, T0 + 30),
+                                      grpc.StatusCode.RESOURCE_EXHAUSTED),
+        "non-finite velocity": (lambda: client.submit_egomotion("bad", [(T0 + 40, 0, 0, 0, 0)], linear_velocity=(np.nan, 0, 0)),
+                                grpc.StatusCode.INVALID_ARGUMENT),
+    })
     assert len(encode_png(huge)) > MAX_MESSAGE
     for name, (call, expected) in cases.items():
         assert code_of(call) == expected, name
@@ -231,6 +257,7 @@ def test_bad_requests_get_status_codes_and_the_server_stays_up(client, stub, pla
     r = client.drive("good", good_now)  # still serving real plans, the good session untouched
     assert r.ready and r.poses.shape[0] == 1 + planner.layout.future_steps
     client.submit_images("bad", {"CAM_A": png}, T0 + 20, T0 + 30)  # the bad session still accepts valid input
+    client.submit_egomotion("bad", [(T0 + 35, 0, 0, 0, 0)])  # the refused NaN-velocity poses (T0 + 40) were not stored
     for uuid in ("good", "bad"):
         client.close_session(uuid)
 

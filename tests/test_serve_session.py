@@ -155,8 +155,10 @@ def test_output_rate_resamples_the_plan(planner):
     np.testing.assert_array_equal(np.diff(r.poses[:, 0]), 250_000)
     cur = r.poses[0, 1:]
     ego = to_ego_frame(r.poses[1:, 1:], cur)
-    np.testing.assert_allclose(ego[1::2], planner.plan_ego, atol=1e-5)  # every other one is a plan step
+    np.testing.assert_allclose(ego[1::2, :2], planner.plan_ego[:, :2], atol=1e-5)  # every other one is a plan step
     np.testing.assert_allclose(ego[0, :2], planner.plan_ego[0, :2] / 2, atol=1e-5)  # halfway to the first
+    step = np.diff(np.vstack([[0.0, 0.0], ego[:, :2]]), axis=0)  # resampled headings: the resampled path's
+    np.testing.assert_allclose(ego[:, 2], np.arctan2(step[:, 1], step[:, 0]), atol=1e-5)
     assert [c.shape for c in r.candidates] == [(12, 4)] * 2
     np.testing.assert_array_equal(r.candidates[0], r.poses[1:])  # candidate 0 is the plan itself here
     np.testing.assert_allclose(to_ego_frame(r.candidates[1][1::2, 1:], cur)[:, 1], planner.plan_ego[:, 1] + 1, atol=1e-5)
@@ -173,8 +175,8 @@ def test_session_command_follows_the_route(planner):
     right = s.route_points.copy()
     s.set_route([(-2, 0, 0)], T0 + 1)  # one waypoint, behind: no route, the previous command and route stay
     assert s.command == "right" and s.route_valid and np.array_equal(s.route_points, right)
-    s.set_route(np.zeros((0, 3)), T0 + 2)
-    assert s.command == "right"
+    s.set_route(np.zeros((0, 3)), T0 + 2)  # no finite waypoint: straight, no route points, a note
+    assert s.command == "straight" and not s.route_valid and "no finite waypoint" in s.notes["route"]
     s.set_route([(6, 3, 0)], T0 + 3)
     feed(s, [T0, T0 + DT_US])
     assert s.drive(T0 + DT_US).command == "left" and planner.observations[-1]["command"] == "left"
@@ -188,7 +190,7 @@ def test_bad_input_is_refused_with_a_reason(planner):
     s = DriveSession("s", planner)
     png = encode_png(frame(3))
     s.add_image("CAM_A", png, T0 - 10, T0)
-    with pytest.raises(InvalidRequest, match="out-of-order frame"):
+    with pytest.raises(InvalidRequest, match="already submitted"):
         s.add_image("CAM_A", png, T0 - 10, T0)
     with pytest.raises(InvalidRequest, match="not one of the session's cameras"):
         s.add_image("CAM_X", png, T0, T0 + 1)
@@ -214,7 +216,7 @@ def test_bad_input_is_refused_with_a_reason(planner):
     s.drive(T0 + 100)
     with pytest.raises(InvalidRequest, match="out-of-order drive"):
         s.drive(T0 + 99)
-    with pytest.raises(InvalidRequest, match="lacks the planner's cameras"):
+    with pytest.raises(InvalidRequest, match="no session camera for the planner.s CAM_B"):
         DriveSession("u", planner, cameras=[CameraInfo("CAM_A")])
     with pytest.raises(InvalidRequest, match="duplicate"):
         DriveSession("u", planner, cameras=[CameraInfo("CAM_A"), CameraInfo("CAM_B"), CameraInfo("CAM_A")])
@@ -274,3 +276,24 @@ def test_registry(planner):
         reg.get("a")
     with pytest.raises(InvalidRequest, match="empty"):
         reg.open("", None)
+
+
+def test_session_drops_the_nan_padding_of_a_route(planner):
+    """AlpaSim pads every route to a fixed number of waypoints with NaN: trailing NaN rows are
+    padding, an all-NaN route means straight with no route points; NaN before a finite row is bad."""
+    s = DriveSession("s", planner)
+    route = np.array([(3, 0, 0), (8, -6, 0)] + [(np.nan, np.nan, np.nan)] * 18)
+    s.set_route(route, T0)
+    assert s.command == "right" and s.route_valid and "2 trailing" not in s.notes["route"]
+    assert "18 trailing non-finite waypoints" in s.notes["route"]
+    clean = DriveSession("c", planner)
+    clean.set_route(route[:2], T0)
+    np.testing.assert_array_equal(s.route_points, clean.route_points)
+    s.set_route(np.full((20, 3), np.nan), T0 + 1)
+    assert s.command == "straight" and not s.route_valid and "no finite waypoint (20 submitted)" in s.notes["route"]
+    feed(s, [T0, T0 + DT_US])
+    plan = s.drive(T0 + DT_US)
+    assert plan.ready and "no finite waypoint" in plan.debug_info()["route"]
+    with pytest.raises(InvalidRequest, match="waypoint 1 is non-finite but a later one is finite"):
+        s.set_route([(3, 0, 0), (np.nan, 0, 0), (8, -6, 0)], T0 + 2)
+    assert s.command == "straight"  # the refused route changed nothing

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import FrameFactory
-from test_vla_common import vla_params, write_dataset, write_prior
+from test_vla_common import assert_headed_along_travel, vla_params, write_dataset, write_prior
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 torch.set_num_threads(1)
@@ -206,7 +206,27 @@ def test_planner_load_and_plan(env):
     assert set(tokens) <= set(result["model"].action_ids)
     np.testing.assert_allclose(out["candidates"], ref["candidates"][0].numpy(), atol=1e-5)
     codes = tokens - result["model"].base_vocab
-    np.testing.assert_allclose(out["plan"], decode_codes(codes[None], planner.model.codebook.numpy())[0], atol=1e-5)
+    chain = decode_codes(codes[None], planner.model.codebook.numpy())[0]
+    np.testing.assert_allclose(out["plan"][:, :2], chain[:, :2], atol=1e-5)  # the tokens' chain ...
+    assert assert_headed_along_travel(out["plan"]) > 0  # ... headed along its direction of travel
+
+
+def test_decoded_tokens_head_along_their_path(env):
+    """The chain's heading (which places the next token) is not the plan's: a token that turns
+    0.3 rad while moving straight ahead, then a standing one, give yaws along the path."""
+    from types import SimpleNamespace
+
+    from lapla.vla.ar_tokens import ARTokensModel
+
+    model = env["result"]["model"]
+    model.eval()
+    with torch.no_grad():
+        cands = model(env["batch"])["candidates"]
+    assert assert_headed_along_travel(cands) > 0
+    stub = SimpleNamespace(codebook=torch.tensor([[2.0, 0.0, 0.3], [0.0, 0.0, 0.0]]))
+    plan = ARTokensModel.decode_codes(stub, torch.tensor([[0, 0, 0, 1, 1, 0]]))[0, 0]
+    torch.testing.assert_close(plan[:, 2], torch.tensor([0.0, 0.3, 0.6, 0.6, 0.6, 0.9]))  # the chain: 0.3 .. 1.2
+    assert assert_headed_along_travel(plan) == 4
 
 
 def test_route_tokens_precede_the_instruction_and_steer_decoding(env):

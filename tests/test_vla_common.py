@@ -103,3 +103,24 @@ def tiny_planner(tmp: Path, factory, variant: str = "M3", **changes) -> Path:
     result = fit_vla(params, factory.layout, str(prior), 0, log=lambda *_: None)
     export_planner(result, params, factory.layout, params.output, {"val/l2_3s": 1.0})
     return Path(params.output)
+
+
+def assert_headed_along_travel(poses, tol: float = 0.05, min_step: float = 0.05) -> int:
+    """(..., T, 3) plans in the current ego frame (p_0 the origin, heading 0): at a step that moves,
+    |yaw - the step's direction| < ``tol``; at one that stands, the previous yaw (0 before the first
+    move). Steps within 1 % of ``min_step`` are skipped. Returns the number of moving steps."""
+    poses = np.asarray(poses, np.float64)
+    moving = 0
+    for plan in poses.reshape(-1, *poses.shape[-2:]):
+        prev_xy, prev_yaw = np.zeros(2), 0.0
+        for x, y, yaw in plan:
+            step = np.array([x, y]) - prev_xy
+            length = np.hypot(*step)
+            if length >= 1.01 * min_step:
+                err = np.angle(np.exp(1j * (yaw - np.arctan2(step[1], step[0]))))
+                assert abs(err) < tol, (plan, step, yaw)
+                moving += 1
+            elif length < 0.99 * min_step:
+                assert abs(np.angle(np.exp(1j * (yaw - prev_yaw)))) < 1e-6, (plan, step, yaw)
+            prev_xy, prev_yaw = np.array([x, y]), yaw
+    return moving

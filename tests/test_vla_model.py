@@ -1,13 +1,14 @@
-"""The LaPla VLA model: trainable set, LoRA, causal ordering, BoN loss, backbone loading, params."""
+"""The LaPla VLA model: trainable set, LoRA, causal ordering, BoN loss, headings, backbone loading, params."""
 
 from __future__ import annotations
 
+import math
 import os
 
 import pytest
 import torch
 from conftest import FrameFactory
-from test_vla_common import vla_params, write_dataset, write_prior
+from test_vla_common import assert_headed_along_travel, vla_params, write_dataset, write_prior
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 torch.set_num_threads(1)
@@ -133,6 +134,90 @@ def test_bon_loss_picks_min_candidate():
         assert idx[i] == int(torch.stack(per).argmin())
     assert idx[0] == 3 and idx[1] == 1
     torch.testing.assert_close(loss, torch.stack(manual).mean())
+
+
+def test_heading_from_positions_on_an_arc_and_a_stop():
+    from lapla.vla.heads import heading_from_positions, with_heading
+
+    # a left arc of radius 20 m from the origin (heading 0), 0.1 rad per step: each step's chord
+    # points half-way between its ends' tangents
+    r, th = 20.0, 0.1 * torch.arange(1, 7, dtype=torch.float64)
+    arc = torch.stack([r * torch.sin(th), r * (1 - torch.cos(th))], -1)
+    torch.testing.assert_close(heading_from_positions(arc), th - 0.05)
+    assert assert_headed_along_travel(with_heading(arc)) == 6
+    # a plan that moves, stops (exactly, then by less than 5 cm), and moves again; one that stands
+    # from the start keeps the current heading 0; one that reverses points backwards
+    plans = torch.tensor([[[1.0, 0.0], [2.0, 1.0], [2.0, 1.0], [2.0, 1.03], [2.0, 3.0]],
+                          [[0.0, 0.0], [0.01, 0.0], [0.02, 0.01], [0.02, 0.01], [1.0, 1.0]],
+                          [[-1.0, 0.0], [-2.0, 0.0], [-2.0, 0.0], [-2.0, 0.0], [-2.0, 0.0]]])
+    want = torch.tensor([[0.0, math.pi / 4, math.pi / 4, math.pi / 4, math.pi / 2],
+                         [0.0, 0.0, 0.0, 0.0, math.atan2(0.99, 0.98)],
+                         [math.pi, math.pi, math.pi, math.pi, math.pi]])
+    torch.testing.assert_close(heading_from_positions(plans), want)
+    assert assert_headed_along_travel(with_heading(plans)) == 3 + 1 + 2
+    assert heading_from_positions(plans.bfloat16()).dtype == torch.bfloat16
+
+
+def test_heading_carries_no_gradient_and_leaves_the_loss_alone():
+    """The decoded theta channel is replaced, the new heading is detached (no NaN from a standing
+    step's atan2 either): the Best-of-N loss and its gradients are those of the decoded x, y."""
+    from lapla.vla.heads import bon_loss, waypoints
+
+    g = torch.Generator().manual_seed(0)
+    feats = torch.randn(2, 3, 6, 3, generator=g)
+    feats[0, 0, 2:, :2] = 0.0  # a candidate that stops
+    feats.requires_grad_(True)
+    target, valid = torch.randn(2, 6, 3, generator=g), torch.ones(2, 6, dtype=torch.bool)
+    loss, _ = bon_loss(waypoints(feats), target, valid, 0.5)
+    loss.backward()
+    new = feats.grad.clone()
+    feats.grad = None
+    decoded = torch.cat([torch.cumsum(feats[..., :2], dim=-2), feats[..., 2:3]], dim=-1)  # the decoded theta
+    old_loss, _ = bon_loss(decoded, target, valid, 0.5)
+    old_loss.backward()
+    assert torch.equal(loss, old_loss) and torch.equal(new, feats.grad)
+    feats.grad = None
+    waypoints(feats)[..., 2].sum().backward()
+    assert torch.equal(feats.grad, torch.zeros_like(feats))
+
+
+def _variant(env, variant: str):
+    """A fresh model of ``variant`` on a freshly loaded backbone (the fixture's prior and params)."""
+    from lapla.vla.backbone import load_backbone
+    from lapla.vla.module import build_module
+
+    if variant == "M3":
+        return env["model"]
+    backbone, tok = load_backbone(env["bdir"])
+    model, _ = build_module(env["params"].model_copy(update={"variant": variant}), env["layout"], backbone, tok,
+                            env["prior"], env["enc"].visual_ids.shape[1], 0)
+    return model
+
+
+@pytest.mark.parametrize("variant", ["M3", "M2", "M1"])
+def test_decoded_plans_head_along_their_path(env, variant):
+    """Every candidate and every selected plan: yaw within 0.05 rad of each moving step's direction,
+    the previous yaw where the plan stands."""
+    from lapla.vla.heads import select
+
+    model = _variant(env, variant)
+    model.eval()
+    with torch.no_grad():
+        out = model(env["batch"])
+    cands = out["candidates"]
+    assert assert_headed_along_travel(cands) > cands.shape[:3].numel() // 2  # the plans do move
+    for how in ("first", "score", "mean", "medoid"):
+        assert_headed_along_travel(select(cands, how, out.get("scores")))
+    if variant == "M1":  # a head that puts every waypoint at one spot: one move, then standing
+        with torch.no_grad():
+            last = model.head.net[-1]
+            saved = last.weight.clone(), last.bias.clone()
+            last.weight.zero_()
+            last.bias.copy_(torch.tensor([3.0, 1.0, 2.5]))
+            plan = model.decode(torch.randn(2, model.T, model.head.net[0].in_features))
+            last.weight.copy_(saved[0]), last.bias.copy_(saved[1])
+        torch.testing.assert_close(plan[..., 2], torch.full_like(plan[..., 2], math.atan2(1.0, 3.0)))
+        assert assert_headed_along_travel(plan) == 2
 
 
 def test_selector_trains_alone_and_picks_its_top_candidate(env):

@@ -100,6 +100,37 @@ def test_resume_after_kill_equals_uninterrupted(setup, trained):
     assert any("starting fresh" in m for m in messages) and not again["resumed"]
 
 
+class _Bomb:
+    def __reduce__(self):
+        return (os.system, ("touch EXECUTED",))
+
+
+def test_a_planted_or_truncated_last_ckpt_is_set_aside(setup, trained, tmp_path, monkeypatch):
+    """A last.ckpt of this very config that is a pickle (or a truncated file) is refused in one
+    line naming it, moved to last.ckpt.rejected, and the run starts fresh; nothing of it runs."""
+    import json
+
+    from lapla.vla.module import LAST
+
+    monkeypatch.chdir(tmp_path)
+    result, params, _ = trained
+    for name, payload in (("bomb", None), ("truncated", b"PK\x03\x04 not a zip")):
+        again = _fit(setup, name)[1]  # a finished run of this config: last.ckpt + sidecar
+        last = Path(again.checkpoints) / LAST
+        if payload is None:
+            torch.save({"state_dict": _Bomb()}, last)
+        else:
+            last.write_bytes(payload)
+        fresh, _, messages = _fit(setup, name)
+        lines = [m for m in messages if "rejected" in m]
+        assert len(lines) == 1 and str(last) in lines[0] and "\n" not in lines[0], messages
+        assert "weights_only=False" not in lines[0]
+        assert not fresh["resumed"] and fresh["checkpoint_rejected"] == f"{last}.rejected"
+        assert Path(f"{last}.rejected").is_file() and last.is_file()  # set aside; the fresh run wrote its own
+        assert json.loads(last.with_suffix(".json").read_text())["global_step"] == STEPS
+    assert not (tmp_path / "EXECUTED").exists()
+
+
 def test_planner_export_load_and_plan(setup, trained):
     from lapla.data.shards import iter_frames
     from lapla.vla.planner import Planner, export_planner
@@ -154,3 +185,20 @@ def test_finetune_variant_stage_writes_beside_the_default():
     assert ar.lora == params.lora and ar.train == params.train
     with pytest.raises(ParamsError, match="vla.variant"):
         stage.variant_params(params, "M9")
+
+
+def test_run_history_stays_out_of_the_planner_artifact(setup, trained, tmp_path):
+    """Timings and the resume flag are the run's, not the model's: the same weights exported after a
+    run that went through and after one that was killed and resumed have one digest."""
+    from lapla.vla.planner import artifact_digest, export_planner
+
+    _, layout, _, _ = setup
+    result, params, _ = trained
+    a, b = tmp_path / "a", tmp_path / "b"
+    export_planner(result, params, layout, a, {"val/l2_3s": 1.5, "train_seconds": 12.0, "resumed": False})
+    export_planner(result, params, layout, b, {"val/l2_3s": 1.5, "train_seconds": 99.0, "backbone_seconds": 3.0,
+                                               "resumed": True})
+    assert artifact_digest(a) == artifact_digest(b)
+    import json
+
+    assert json.loads((a / "config.json").read_text())["metrics"] == {"val/l2_3s": 1.5}

@@ -234,6 +234,10 @@ def main(argv: list[str] | None = None) -> int:
     srv.add_argument("--output-rate-hz", type=float, default=None, help="rate of returned poses (default 1/dt)")
     srv.add_argument("--grace-s", type=float, default=10.0, help="on SIGTERM/SIGINT, time for in-flight calls")
     srv.add_argument("--allow-shutdown", action="store_true", help="honour the shut_down RPC")
+    srv.add_argument("--camera-map", default="", metavar="ROLE=ID,...",
+                     help="the session camera feeding each planner view (default: same name, else AlpaSim's rig)")
+    srv.add_argument("--allow-missing-cameras", action="store_true",
+                     help="a planner view without a session camera is black (flagged in the debug info), not refused")
     srv.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     srv.add_argument("--params", default="params.yaml", help="for base.tracking_uri when resolving models:/ URIs")
     srv.set_defaults(func=_serve)

@@ -9,6 +9,11 @@ keeps tracking the last plan at the simulator's 10 Hz.
   the path; the wheel angle is ``atan(2 wheelbase sin(alpha) / L)`` (alpha: the target's bearing
   in the ego frame), sent to MetaDrive as ``angle / max_steer_deg`` clipped to [-1, 1]
   (MetaDrive turns the wheels by ``action * max_steering``, 40 degrees for its default car).
+* Heading (``track``): ``path`` (the default) follows the plan's positions only, as above;
+  ``pose`` follows the full pose, as AlpaSim's controllers do, with a Stanley-like term added to
+  the wheel angle: ``heading_gain * wrap(yaw_plan - yaw)``, ``yaw_plan`` the plan's yaw (linear in
+  time) ``speed_preview_s`` ahead of now. A plan whose yaws disagree with its own path then pulls
+  the car off that path, so wrong headings show in the closed-loop metrics.
 * Speed: the target is the plan's speed (segment length over its duration, linear in time)
   ``speed_preview_s`` ahead of now, and ``u = kp e + ki integral(e) + kd de/dt`` (integral
   clamped to ``integral_limit``) is MetaDrive's throttle (u > 0) / brake (u < 0) in [-1, 1]. A
@@ -17,7 +22,10 @@ keeps tracking the last plan at the simulator's 10 Hz.
 The gains are params (``eval_closed.controller``); the defaults were tuned on MetaDrive's default
 vehicle (wheelbase 2.47 m): tracking a perfect plan (along the route at 8 m/s, replanned at 2 Hz)
 the car stays within 0.07 m (mean) / 0.1 m (worst) of a curve and 0.1 m / 0.4 m of a roundabout, at
-8.0 m/s; a standing plan brings it to a stop (tests/test_closed_loop_controller.py checks these).
+8.0 m/s; a standing plan brings it to a stop. With ``track = pose`` (``heading_gain`` 0.5) it tracks
+the same plans as closely (0.08 m / 0.14 m of the curve, 0.14 m / 0.4 m of the roundabout), and
+plans whose yaws are 0.6 rad off their path pull it about 0.75 m off, which ``path`` does not notice
+(tests/test_closed_loop_controller.py checks these).
 """
 
 from __future__ import annotations
@@ -49,6 +57,12 @@ class Controller:
         seg = np.hypot(*np.diff(p[:, 1:3], axis=0).T) / (np.diff(p[:, 0]) * 1e-6)
         mid = 0.5 * (p[1:, 0] + p[:-1, 0])
         return float(np.interp(t_us + self.g.speed_preview_s * 1e6, mid, seg))
+
+    def heading_error(self, t_us: float, yaw: float) -> float:
+        """wrap(plan yaw ``speed_preview_s`` ahead of now - ``yaw``), radians."""
+        p = self.plan
+        d = np.interp(t_us + self.g.speed_preview_s * 1e6, p[:, 0], np.unwrap(p[:, 3])) - yaw
+        return float(np.arctan2(np.sin(d), np.cos(d)))
 
     def steering(self, pose: tuple[float, float, float], speed: float) -> float:
         """Pure-pursuit wheel angle (radians, positive left) towards the plan's path."""
@@ -83,7 +97,10 @@ class Controller:
         if self.plan is None:
             raise RuntimeError("no plan to track")
         g = self.g
-        steer = np.degrees(self.steering(pose, speed)) / g.max_steer_deg
+        wheel = self.steering(pose, speed)
+        if g.track == "pose":
+            wheel += g.heading_gain * self.heading_error(t_us, pose[2])
+        steer = np.degrees(wheel) / g.max_steer_deg
         target = self.target_speed(t_us)
         if target < g.stop_speed and speed < 1.0:
             self._integral, self._last_error = 0.0, None

@@ -28,6 +28,7 @@ call so that the report can give p50/p99 and the share of gRPC + serving overhea
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from dataclasses import dataclass, field
@@ -110,9 +111,22 @@ def traffic_boxes(env) -> np.ndarray:
     return boxes(env)  # (K, 9): x, y, heading, length, width, vx, vy, category, height
 
 
+def harness_camera_ids(layout) -> dict[str, str]:
+    """{planner view: the harness camera id}: the harness names its cameras as a simulator does
+    (``metadrive_<view>``), and the server maps them to the planner's views with ``--camera-map``,
+    the code path an AlpaSim rollout takes (lapla.serve.cameras)."""
+    return {role: f"metadrive_{role.lower()}" for role in layout.cameras}
+
+
+def camera_map_arg(layout) -> str:
+    """The ``lapla serve --camera-map`` value for the harness's cameras."""
+    return ",".join(f"{role}={cam}" for role, cam in harness_camera_ids(layout).items())
+
+
 class PlannerLink:
     """What the runtime needs to drive through a planner server: the client, the rollout's
-    cameras (the planner's rig, from its artifact) and a rig that renders them."""
+    cameras (the planner's rig, from its artifact, under the harness's own camera ids) and a rig
+    that renders them."""
 
     def __init__(self, client, planner_dir):
         import json
@@ -133,9 +147,10 @@ class PlannerLink:
                             fov_deg=float(rig[c]["fov_deg"]), x=float(rig[c]["x"]), y=float(rig[c]["y"]),
                             z=float(rig[c]["z"]), yaw_deg=float(rig[c]["yaw_deg"]),
                             pitch_deg=float(rig[c]["pitch_deg"])) for c in self.layout.cameras]
+        ids = harness_camera_ids(self.layout)
         self.client, self.rig = client, CameraRig(specs)
-        self.names = list(self.layout.cameras)
-        self.cameras = cameras_from_layout(self.layout)
+        self.names = [ids[c] for c in self.layout.cameras]
+        self.cameras = [dataclasses.replace(c, logical_id=ids[c.logical_id]) for c in cameras_from_layout(self.layout)]
         self.frame_offset_steps = round(self.layout.dt * SIM_HZ)
         if abs(self.frame_offset_steps * SIM_DT - self.layout.dt) > 1e-6:
             raise ValueError(f"the planner's dt {self.layout.dt} s is not a multiple of the simulator's {SIM_DT} s")

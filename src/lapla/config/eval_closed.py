@@ -4,6 +4,7 @@ how often they replan, the controller's gains, the GIFs and the output folder.""
 from __future__ import annotations
 
 import re
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
@@ -13,7 +14,8 @@ EXPERT = "expert"  # the row driven by MetaDrive's IDM expert itself (no planner
 
 
 class ControllerParams(Section):
-    """Pure pursuit + speed PID (see lapla.closed_loop.controller for what each gain does)."""
+    """Pure pursuit + speed PID, and with ``track = pose`` a heading term (see
+    lapla.closed_loop.controller for what each gain does)."""
 
     lookahead_min_m: float = Field(4.0, gt=0, le=50)
     lookahead_s: float = Field(0.6, ge=0, le=5)
@@ -25,6 +27,8 @@ class ControllerParams(Section):
     integral_limit: float = Field(3.0, ge=0, le=100)
     speed_preview_s: float = Field(0.3, ge=0, le=3)
     stop_speed: float = Field(0.3, ge=0, le=5)
+    track: Literal["path", "pose"] = "path"  # pose: also steer towards the plan's yaw (heading_gain)
+    heading_gain: float = Field(0.5, ge=0, le=5)
 
 
 class Params(Section):

@@ -40,7 +40,6 @@ CONFIG, WEIGHTS = "config.json", "weights.safetensors"
 KIND = "baseline"
 NAMES = ("constant_velocity", "ego_mlp")
 LABELS = {"constant_velocity": "constant velocity", "ego_mlp": "ego-status MLP"}  # eval_open's row names
-MIN_STEP_M = 1e-3  # a step shorter than this keeps the previous heading (a standing car)
 
 
 @dataclass(frozen=True)
@@ -127,16 +126,14 @@ def export_baselines(root: str | Path, layout, mlp, info: dict | None = None) ->
 
 
 def headings(xy: np.ndarray) -> np.ndarray:
-    """(T, 2) waypoints (from the origin) -> (T, 3) with the heading of each step's motion (the
-    previous heading, 0 at first, where a step is shorter than MIN_STEP_M)."""
-    xy = np.asarray(xy, np.float64)
-    steps = np.diff(np.vstack([np.zeros((1, 2)), xy]), axis=0)
-    out, last = np.zeros(len(xy)), 0.0
-    for k, (dx, dy) in enumerate(steps):
-        if np.hypot(dx, dy) >= MIN_STEP_M:
-            last = float(np.arctan2(dy, dx))
-        out[k] = last
-    return np.concatenate([xy, out[:, None]], 1).astype(np.float32)
+    """(T, 2) waypoints (from the origin) -> (T, 3) with the heading of each step's motion, as every
+    planner's (:func:`lapla.vla.heads.heading_from_positions`: the previous heading, 0 at first,
+    where a step is shorter than its ``MIN_STEP_M``)."""
+    import torch
+
+    from lapla.vla.heads import with_heading
+
+    return with_heading(torch.from_numpy(np.asarray(xy, np.float64))).numpy().astype(np.float32)
 
 
 def acceleration_from_history(ego_history: np.ndarray, valid: np.ndarray, speed: float, dt: float) -> float:

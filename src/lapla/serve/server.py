@@ -18,6 +18,12 @@ remote shut_down disabled   PERMISSION_DENIED   shut_down without --allow-shutdo
 a bug                       INTERNAL            (logged with its traceback)
 ==========================  ==================  ==========================================
 
+Cameras: each of the planner's views is fed by one session camera (``--camera-map ROLE=ID``, else
+a camera named like the view, else AlpaSim's rig: :mod:`lapla.serve.cameras`), its frames resampled
+to the trained view; ``--allow-missing-cameras`` turns a view without a camera into a black one.
+Unknown fields of AlpaSim's messages are ignored; ``get_version`` reports the AlpaSim protocol
+release the protos follow.
+
 The standard gRPC health service (``grpc.health.v1.Health``) reports SERVING for ``""`` and
 ``egodriver.EgodriverService`` once the planner is loaded, NOT_SERVING while shutting down.
 """
@@ -38,6 +44,7 @@ import grpc
 import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
+from lapla.serve.cameras import CameraMapError, parse_camera_map
 from lapla.serve.proto import API_VERSION, common_pb2, egodriver_pb2, egodriver_pb2_grpc
 from lapla.serve.session import (CameraInfo, InvalidRequest, LimitExceeded, LockedPlanner, SessionError,
                                  SessionExists, SessionRegistry, SessionSettings, UnknownSession, quat_from_yaw,
@@ -82,14 +89,22 @@ def camera_from_proto(cam) -> CameraInfo:
     logical_id = cam.logical_id or spec.logical_id
     which = spec.WhichOneof("camera_param")
     fx = fy = cx = cy = 0.0
+    model, forward, backward, radial = "", (), (), ()
     if which in ("opencv_pinhole_param", "opencv_fisheye_param"):
         p = getattr(spec, which)
         fx, fy, cx, cy = p.focal_length_x, p.focal_length_y, p.principal_point_x, p.principal_point_y
+        model = "pinhole" if which == "opencv_pinhole_param" else "fisheye"
+        radial = tuple(p.radial_coeffs) if model == "fisheye" else ()
     elif which == "ftheta_param":
-        cx, cy = spec.ftheta_param.principal_point_x, spec.ftheta_param.principal_point_y
+        f = spec.ftheta_param
+        cx, cy, model = f.principal_point_x, f.principal_point_y, "ftheta"
+        forward, backward = tuple(f.angle_to_pixeldist_poly), tuple(f.pixeldist_to_angle_poly)
     v, q = cam.rig_to_camera.vec, cam.rig_to_camera.quat
+    values = [fx, fy, cx, cy, v.x, v.y, v.z, q.w, q.x, q.y, q.z, *forward, *backward, *radial]
+    if not all(np.isfinite(values)):
+        raise InvalidRequest(f"camera {logical_id!r}: non-finite intrinsics or pose")
     return CameraInfo(logical_id, int(spec.resolution_w), int(spec.resolution_h), fx, fy, cx, cy,
-                      (v.x, v.y, v.z, q.w, q.x, q.y, q.z))
+                      (v.x, v.y, v.z, q.w, q.x, q.y, q.z), model, forward, backward, radial)
 
 
 def camera_to_proto(cam: CameraInfo):
@@ -223,10 +238,11 @@ def _git_hash() -> str:
 def version_message(planner, digest: str = "") -> common_pb2.VersionId:
     import lapla
 
+    major, minor, patch = API_VERSION
     text = f"lapla {lapla.__version__}; planner {planner.params.variant}"
     if digest:
         text += f" sha256:{digest[:16]}"
-    major, minor, patch = API_VERSION
+    text += f"; protocol alpasim_grpc {major}.{minor}.{patch}"
     return common_pb2.VersionId(version_id=text, git_hash=_git_hash(),
                                 grpc_api_version=common_pb2.VersionId.APIVersion(major=major, minor=minor, patch=patch))
 
@@ -297,8 +313,14 @@ def run(args) -> int:
         print(f"lapla serve: cannot load the planner {args.planner}: {e}", file=sys.stderr)
         return 1
     done = threading.Event()
+    try:
+        camera_map = parse_camera_map(args.camera_map, planner.layout.cameras)
+    except CameraMapError as e:
+        print(f"lapla serve: --camera-map: {e}", file=sys.stderr)
+        return 2
     settings = SessionSettings(frame_tolerance_s=args.frame_tolerance_s, output_rate_hz=args.output_rate_hz,
-                               max_image_pixels=args.max_image_pixels)
+                               max_image_pixels=args.max_image_pixels, camera_map=camera_map,
+                               allow_missing_cameras=args.allow_missing_cameras)
     try:
         server, port = serve(planner, args.host, args.port, max_workers=args.workers,
                              max_message_bytes=int(args.max_message_mb * 1024 * 1024), max_sessions=args.max_sessions,

@@ -9,7 +9,9 @@ closed-loop harness and the benchmarks use it in-process.
 
 Observation, for a drive at ``time_now_us`` (dt = the planner's ``layout.dt``, 0.5 s):
 
-* images: for each of the planner's cameras (layout order) and each k = H..0, the cached frame
+* images: for each of the planner's views (layout order), fed by the session camera the camera
+  map assigns it and resampled to the trained view (:mod:`lapla.serve.cameras`), and each
+  k = H..0, the cached frame
   (timestamp = ``frame_end_us``, never later than ``time_now_us``) nearest to
   ``time_now_us - k dt``; it must lie within ``frame_tolerance_s`` (dt / 2 by default), else the
   session is not ready yet;
@@ -19,8 +21,10 @@ Observation, for a drive at ``time_now_us`` (dt = the planner's ``layout.dt``, 0
   one are marked invalid;
 * command and route points: from the latest route, by :func:`lapla.data.route.command_from_points`
   and :func:`lapla.data.route.route_points`, the functions that labelled the training frames
-  (a route with fewer than two finite waypoints keeps the previous command and route; "straight"
-  and no route before any route: ``route_valid`` false).
+  (trailing non-finite waypoints are padding and dropped; a route with no finite waypoint gives
+  "straight" and no route points; one that gives no route points (a single waypoint behind the
+  ego) keeps the previous command and route; "straight" and no route before any route:
+  ``route_valid`` false).
 
 The plan (T poses at dt spacing in the ego frame) comes back as local-frame poses: first the
 current ego pose at ``time_now_us``, then the waypoints at ``time_now_us + j / output_rate_hz``
@@ -31,11 +35,11 @@ has arrived, ``drive`` returns an empty plan and the reason.
 
 from __future__ import annotations
 
+import bisect
 import io
 import math
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,7 +48,10 @@ from lapla.data.bev import to_ego_frame, wrap_angle
 from lapla.data.images import decode_image
 from lapla.data.route import command_from_points, route_points
 from lapla.data.schema import COMMANDS
+from lapla.serve.cameras import CameraMapError, ViewAdapter, resolve_camera_map
 
+MAX_CAMERA_SIDE = 65_536  # pixels: a declared resolution beyond this is refused at start_session
+MAX_TIME_US = 2**63 - 1  # timestamps are fixed64 on the wire; beyond int64 is refused
 
 
 class SessionError(ValueError):
@@ -65,6 +72,14 @@ class UnknownSession(KeyError):
 
 class SessionExists(SessionError):
     """A session with this id is already open: ALREADY_EXISTS."""
+
+
+def check_time_us(value, what: str = "timestamp") -> int:
+    """An integer timestamp in [0, 2^63): fixed64 on the wire, int64 inside."""
+    t = int(value)
+    if not 0 <= t <= MAX_TIME_US:
+        raise InvalidRequest(f"{what} {t} is outside [0, 2^63) microseconds")
+    return t
 
 
 # ---------------------------------------------------------------- geometry helpers
@@ -97,8 +112,8 @@ def ego_to_local(poses_ego: np.ndarray, origin: tuple[float, float, float]) -> n
 
 def resample_plan(plan: np.ndarray, dt: float, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
     """(..., T, 3) ego-frame waypoints at ``dt, 2 dt, ..`` -> (times_s, poses (..., T', 3)) at
-    ``j / rate_hz``, j = 1.. up to the plan's horizon, linearly interpolated from the origin
-    (heading unwrapped)."""
+    ``j / rate_hz``, j = 1.. up to the plan's horizon: positions linearly interpolated from the
+    origin, headings the resampled path's direction of travel (lapla.vla.heads)."""
     plan = np.asarray(plan, np.float64)
     steps = plan.shape[-2]
     taus = dt * np.arange(1, steps + 1)
@@ -110,7 +125,11 @@ def resample_plan(plan: np.ndarray, dt: float, rate_hz: float) -> tuple[np.ndarr
     full = np.concatenate([np.zeros(plan.shape[:-2] + (1, 3)), plan], axis=-2).reshape(-1, steps + 1, 3)
     full[..., 2] = np.unwrap(full[..., 2], axis=-1)
     out = np.stack([np.stack([np.interp(new, knots, f[:, i]) for i in range(3)], 1) for f in full])
-    out[..., 2] = wrap_angle(out[..., 2])
+    import torch
+
+    from lapla.vla.heads import heading_from_positions
+
+    out[..., 2] = heading_from_positions(torch.from_numpy(out[..., :2])).numpy()  # the resampled path's own
     return new, out.reshape(plan.shape[:-2] + (n, 3))
 
 
@@ -130,6 +149,10 @@ class CameraInfo:
     cx: float = 0.0
     cy: float = 0.0
     rig_to_camera: tuple[float, float, float, float, float, float, float] = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+    model: str = ""  # pinhole | fisheye | ftheta; "" = pinhole when fx, fy are given
+    angle_to_pixels: tuple[float, ...] = ()  # f-theta polynomials (coefficients, lowest order first)
+    pixels_to_angle: tuple[float, ...] = ()
+    radial: tuple[float, ...] = ()  # fisheye k1..k4
 
 
 def cameras_from_layout(layout) -> list[CameraInfo]:
@@ -162,7 +185,9 @@ def image_size(data: bytes) -> tuple[int, int]:
     try:
         with Image.open(io.BytesIO(data)) as im:
             return im.size
-    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as e:
+    except Image.DecompressionBombError as e:  # the header declares more pixels than Pillow will open
+        raise LimitExceeded(f"image too large: {e}") from None
+    except (UnidentifiedImageError, OSError, ValueError) as e:
         raise InvalidRequest(f"undecodable image ({type(e).__name__}: {e})") from None
 
 
@@ -175,6 +200,8 @@ class SessionSettings:
     max_frames_per_camera: int = 32
     max_image_pixels: int = 4096 * 4096
     keep_margin_s: float = 1.0  # frames / poses older than the history window plus this are dropped
+    camera_map: dict[str, str] = field(default_factory=dict)  # planner view -> session camera id
+    allow_missing_cameras: bool = False  # a view without a session camera is black (else refused)
 
 
 @dataclass
@@ -190,10 +217,11 @@ class DrivePlan:
     candidates: list[np.ndarray] = field(default_factory=list)
     plan_s: float = 0.0
     frame_times_us: dict[str, list[int]] = field(default_factory=dict)
+    notes: dict = field(default_factory=dict)  # the session's camera map, missing views, route notes
 
     def debug_info(self) -> dict:
         return {"ready": self.ready, "reason": self.reason, "command": self.command, "plan_s": self.plan_s,
-                "frame_times_us": self.frame_times_us, "candidates": len(self.candidates)}
+                "frame_times_us": self.frame_times_us, "candidates": len(self.candidates), **self.notes}
 
 
 class LockedPlanner:
@@ -226,19 +254,38 @@ class DriveSession:
         if not self.output_rate_hz > 0:
             raise InvalidRequest(f"output rate {self.output_rate_hz} Hz must be positive")
 
-        cameras = list(cameras) if cameras is not None else cameras_from_layout(lay)
+        trained = cameras_from_layout(lay)
+        cameras = list(cameras) if cameras is not None else trained
         ids = [c.logical_id for c in cameras]
         if any(not i for i in ids):
             raise InvalidRequest("a camera has an empty logical_id")
         if len(set(ids)) != len(ids):
             raise InvalidRequest(f"duplicate camera logical_id in {ids}")
-        missing = [c for c in self.required if c not in ids]
-        if missing:
-            raise InvalidRequest(f"the rollout lacks the planner's cameras {missing} (the planner needs "
-                                 f"{list(self.required)}; the rollout has {ids})")
+        for c in cameras:
+            if not (0 <= c.width <= MAX_CAMERA_SIDE and 0 <= c.height <= MAX_CAMERA_SIDE):
+                raise InvalidRequest(f"camera {c.logical_id!r}: {c.width}x{c.height} px is beyond "
+                                     f"{MAX_CAMERA_SIDE} px a side")
+            if c.width * c.height > self.settings.max_image_pixels:
+                raise LimitExceeded(f"camera {c.logical_id!r}: {c.width}x{c.height} px exceeds the limit of "
+                                    f"{self.settings.max_image_pixels} pixels")
         self.cameras = {c.logical_id: c for c in cameras}
-        self._frames: dict[str, deque] = {c: deque(maxlen=self.settings.max_frames_per_camera) for c in self.required}
-        self._last_frame_us: dict[str, int] = {}
+        try:
+            feeds = resolve_camera_map(self.required, ids, self.settings.camera_map, self.settings.allow_missing_cameras)
+            by_role = {c.logical_id: c for c in trained}
+            self.views = {role: ViewAdapter(role, by_role[role], self.cameras[cam])
+                          for role, cam in feeds.items() if cam is not None}
+        except CameraMapError as e:
+            raise InvalidRequest(str(e)) from None
+        self.missing = [role for role, cam in feeds.items() if cam is None]
+        self.black = {role: np.zeros((by_role[role].height, by_role[role].width, 3), np.uint8) for role in self.missing}
+        self.notes = {"cameras": {role: v.info for role, v in self.views.items()}}
+        if self.missing:
+            self.notes["missing_cameras"] = list(self.missing)
+        self._roles_of: dict[str, list[str]] = {}
+        for role, view in self.views.items():
+            self._roles_of.setdefault(view.source.logical_id, []).append(role)
+        self._frames: dict[str, list] = {c: [] for c in self.required}  # (frame_end_us, view), time-ordered
+        self._frame_times: dict[str, set[int]] = {}  # per session camera: the stored frames' times
         self._times: list[int] = []  # ego poses, time-ordered
         self._poses: list[tuple[float, float, float, float]] = []  # x, y, z, yaw (local)
         self._speed = 0.0
@@ -254,11 +301,14 @@ class DriveSession:
     # ------------------------------------------------------------ inputs
 
     def add_image(self, logical_id: str, image, frame_start_us: int, frame_end_us: int) -> None:
-        """One camera frame (encoded PNG/JPEG bytes or an (H, W, 3) uint8 array); its time is
-        ``frame_end_us``, which must grow strictly per camera."""
+        """One camera frame (encoded PNG/JPEG bytes or an (H, W, 3) uint8 array), timed by
+        ``frame_end_us``. Frames may arrive in any order (a simulator uploads them concurrently):
+        each is decoded, resampled into the planner views it feeds and inserted at its time; refused
+        are a duplicate time of the same camera and a frame older than the last ``drive`` (it can
+        no longer be used as planned). A frame of a camera no view uses is checked and dropped."""
         if logical_id not in self.cameras:
             raise InvalidRequest(f"camera {logical_id!r} is not one of the session's cameras {list(self.cameras)}")
-        start, end = int(frame_start_us), int(frame_end_us)
+        start, end = check_time_us(frame_start_us, "frame_start_us"), check_time_us(frame_end_us, "frame_end_us")
         if end < start:
             raise InvalidRequest(f"{logical_id}: frame_end_us {end} is before frame_start_us {start}")
         if isinstance(image, (bytes, bytearray, memoryview)):
@@ -268,7 +318,7 @@ class DriveSession:
                 raise LimitExceeded(f"{logical_id}: image of {w}x{h} pixels exceeds the limit of "
                                     f"{self.settings.max_image_pixels} pixels")
             try:
-                decode_image(image)
+                image = decode_image(image)
             except ValueError as e:
                 raise InvalidRequest(f"{logical_id}: {e}") from None
         else:
@@ -276,19 +326,33 @@ class DriveSession:
             if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
                 raise InvalidRequest(f"{logical_id}: an image array must be (H, W, 3) uint8, got "
                                      f"{image.shape} {image.dtype}")
+        roles = self._roles_of.get(logical_id, [])
+        try:
+            views = [(role, self.views[role].apply(image)) for role in roles]
+        except ValueError as e:
+            raise InvalidRequest(str(e)) from None
         with self._lock:
-            last = self._last_frame_us.get(logical_id)
-            if last is not None and end <= last:
-                raise InvalidRequest(f"{logical_id}: out-of-order frame: frame_end_us {end} is not after "
-                                     f"the previous frame's {last}")
-            self._last_frame_us[logical_id] = end
-            if logical_id not in self._frames:  # a rollout camera the planner does not use
-                return
-            cache = self._frames[logical_id]
-            cache.append((end, image))
-            horizon = end - self.history_frames * self.dt_us - self.tolerance_us - int(self.settings.keep_margin_s * 1e6)
-            while len(cache) > 1 and cache[0][0] < horizon:
-                cache.popleft()
+            if self.last_drive_us is not None and end < self.last_drive_us:
+                raise InvalidRequest(f"{logical_id}: frame_end_us {end} is older than the last drive at "
+                                     f"{self.last_drive_us}: too late to be used")
+            stored = self._frame_times.setdefault(logical_id, set())
+            if end in stored:
+                raise InvalidRequest(f"{logical_id}: a frame with frame_end_us {end} was already submitted")
+            stored.add(end)
+            newest = None
+            for role, view in views:
+                cache = self._frames[role]
+                bisect.insort(cache, (end, view), key=lambda f: f[0])
+                newest = cache[-1][0]
+                horizon = newest - self.history_frames * self.dt_us - self.tolerance_us - int(self.settings.keep_margin_s * 1e6)
+                drop = 0
+                while len(cache) - drop > 1 and (cache[drop][0] < horizon
+                                                 or len(cache) - drop > self.settings.max_frames_per_camera):
+                    drop += 1
+                del cache[:drop]
+            if newest is not None:
+                horizon = newest - self.history_frames * self.dt_us - self.tolerance_us - int(self.settings.keep_margin_s * 1e6)
+                stored.difference_update([t for t in stored if t < horizon])
 
     def add_egomotion(self, poses, linear_velocity=None, linear_acceleration=None, angular_velocity=None) -> None:
         """Ego poses ``[(t_us, x, y, z, yaw), ...]`` in the local frame, strictly time-ordered; the
@@ -299,12 +363,18 @@ class DriveSession:
             raise InvalidRequest("the ego trajectory has no poses")
         if any(len(r) != 5 for r in rows):
             raise InvalidRequest("each ego pose must be (t_us, x, y, z, yaw)")
-        times = [int(r[0]) for r in rows]
+        times = [check_time_us(r[0], "ego pose timestamp_us") for r in rows]
         values = np.asarray([r[1:] for r in rows], np.float64)
         if not np.isfinite(values).all():
             raise InvalidRequest("the ego trajectory has non-finite values")
         if any(b <= a for a, b in zip(times, times[1:])):
             raise InvalidRequest(f"out-of-order ego poses: timestamps {times} are not strictly increasing")
+        speed = None
+        if linear_velocity is not None:  # checked before anything is stored
+            v = np.asarray(linear_velocity, np.float64)
+            if v.shape != (3,) or not np.isfinite(v).all():
+                raise InvalidRequest("linear_velocity must be 3 finite numbers")
+            speed = float(np.hypot(v[0], v[1]))
         with self._lock:
             if self._times and times[0] < self._times[-1]:
                 raise InvalidRequest(f"out-of-order ego poses: timestamp {times[0]} is before the latest "
@@ -319,27 +389,42 @@ class DriveSession:
             while drop < len(self._times) - 2 and self._times[drop + 1] <= horizon:
                 drop += 1
             del self._times[:drop], self._poses[:drop]
-            if linear_velocity is not None:
-                v = np.asarray(linear_velocity, np.float64)
-                if v.shape != (3,) or not np.isfinite(v).all():
-                    raise InvalidRequest("linear_velocity must be 3 finite numbers")
-                self._speed = float(np.hypot(v[0], v[1]))
+            if speed is not None:
+                self._speed = speed
 
     def set_route(self, waypoints_rig, timestamp_us: int) -> None:
-        """The route: (K, 3) waypoints in the rig frame at ``timestamp_us`` (non-decreasing)."""
+        """The route: (K, 3) waypoints in the rig frame at ``timestamp_us`` (non-decreasing).
+        Non-finite waypoints at the end are padding (AlpaSim pads every route to a fixed length)
+        and are dropped; a non-finite waypoint before a finite one is refused. A route with no
+        finite waypoint gives the "straight" command and no route points (noted in the debug
+        info); one that gives no route points (a single waypoint behind) keeps the previous ones."""
         wp = np.asarray(waypoints_rig, np.float64)
         if wp.size == 0:
             wp = np.zeros((0, 3))
         if wp.ndim != 2 or wp.shape[1] not in (2, 3):
             raise InvalidRequest(f"route waypoints must be (K, 3), got {list(wp.shape)}")
-        if not np.isfinite(wp).all():
-            raise InvalidRequest("route waypoints have non-finite values")
+        finite = np.isfinite(wp).all(axis=1)
+        kept = int(np.flatnonzero(finite)[-1]) + 1 if finite.any() else 0
+        if not finite[:kept].all():
+            bad = int(np.flatnonzero(~finite[:kept])[0])
+            raise InvalidRequest(f"route waypoint {bad} is non-finite but a later one is finite (only trailing "
+                                 "padding may be non-finite)")
+        t = check_time_us(timestamp_us, "route timestamp_us")
         with self._lock:
-            if self.route_time_us is not None and int(timestamp_us) < self.route_time_us:
-                raise InvalidRequest(f"out-of-order route: timestamp {timestamp_us} is before the previous "
+            if self.route_time_us is not None and t < self.route_time_us:
+                raise InvalidRequest(f"out-of-order route: timestamp {t} is before the previous "
                                      f"route's {self.route_time_us}")
-            self.route, self.route_time_us = wp, int(timestamp_us)
-            points, valid = route_points(wp)
+            self.route, self.route_time_us = wp[:kept], t
+            self.notes.pop("route", None)
+            if kept < len(wp):
+                self.notes["route"] = f"{len(wp) - kept} trailing non-finite waypoints (padding) dropped"
+            if kept == 0:
+                self.command = "straight"
+                self.route_points, self.route_valid = route_points(np.zeros((0, 2)))
+                self.notes["route"] = (f"the route has no finite waypoint ({len(wp)} submitted): command straight, "
+                                       "no route points")
+                return
+            points, valid = route_points(wp[:kept])
             if valid:
                 self.command = command_from_points(points, valid)
                 self.route_points, self.route_valid = points, valid
@@ -359,6 +444,9 @@ class DriveSession:
         """For each planner camera, the frames for k = H..0, or the reason they are missing."""
         picked, times = {}, {}
         for cam in self.required:
+            if cam in self.black:  # --allow-missing-cameras: a black view, flagged in the debug info
+                picked[cam], times[cam] = [self.black[cam]] * (self.history_frames + 1), []
+                continue
             cache = [f for f in self._frames[cam] if f[0] <= time_now_us]
             if not cache:
                 return None, None, f"waiting for camera frames: {cam} has no frame at or before {time_now_us} us"
@@ -408,7 +496,7 @@ class DriveSession:
 
     def drive(self, time_now_us: int, time_query_us: int | None = None) -> DrivePlan:
         """Plan at ``time_now_us`` (non-decreasing across calls); an empty plan while not ready."""
-        now = int(time_now_us)
+        now = check_time_us(time_now_us, "time_now_us")
         with self._lock:
             if self.last_drive_us is not None and now < self.last_drive_us:
                 raise InvalidRequest(f"out-of-order drive: time_now_us {now} is before the previous drive's "
@@ -416,9 +504,9 @@ class DriveSession:
             self.last_drive_us = now
             self.drives += 1
             obs, reason, extra = self.observation(now)
-            command = self.command
+            command, notes = self.command, dict(self.notes)
             if obs is None:
-                return DrivePlan(False, reason, command, np.zeros((0, 4)))
+                return DrivePlan(False, reason, command, np.zeros((0, 4)), notes=notes)
             start = time.perf_counter()
             out = self.planner.plan(obs)
             plan_s = time.perf_counter() - start
@@ -433,7 +521,7 @@ class DriveSession:
         poses = np.vstack([[now, x, y, yaw], timed(plan)])
         cands = timed(resample_plan(np.asarray(out["candidates"]), self.dt_us / 1e6, self.output_rate_hz)[1])
         candidates = list(cands)
-        return DrivePlan(True, "", command, poses, z, candidates, plan_s, extra["frame_times_us"])
+        return DrivePlan(True, "", command, poses, z, candidates, plan_s, extra["frame_times_us"], notes)
 
 
 class SessionRegistry:

@@ -1,7 +1,7 @@
 """The LaPla VLA: an Emu3 backbone with LoRA, latent-aligned planning through the frozen prior.
 
 backbone.py (Emu3: tiny embedded or a local checkpoint), tokenizer.py, sequence.py (X = [V, A, N,
-P, Q]), heads.py (phi_hist/phi_fut, perturbations, cumsum decoding, BoN loss, selection),
+P, Q]), heads.py (phi_hist/phi_fut, perturbations, cumsum decoding, headings, BoN loss, selection),
 model.py (LaPlaModel, variants M3/M3_no_vqa/M2/M1), ar_tokens.py (the AutoVLA-style baseline),
 data.py, module.py (Lightning, checkpoints, resume, the stage's logic), planner.py (export and
 :class:`Planner`).

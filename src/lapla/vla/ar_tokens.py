@@ -24,7 +24,9 @@ be a codebook entry for :func:`lapla.prior.kdisk.decode`), T steps: one prefill 
 [V, A, N] with ``use_cache=True``, then T-1 single-token steps that feed the previous token's id
 through the backbone's (resized) embedding and reuse the backbone's own KV cache (``cache=`` in
 transformers 5, ``past_key_values=`` before). The tokens are chained from the current pose
-(0, 0, 0) by :func:`lapla.prior.kdisk.decode`: one candidate, (B, 1, T, 3).
+(0, 0, 0) by :func:`lapla.prior.kdisk.decode`: one candidate, (B, 1, T, 3). As for every variant,
+its headings are the direction of travel of its positions
+(:func:`lapla.vla.heads.heading_from_positions`); the chain's own heading only places the next token.
 
 Trainable, and nothing else: the LoRA adapters, phi_hist, the K new embedding rows and the K new
 LM-head rows.
@@ -41,7 +43,7 @@ from torch import nn
 from transformers.models.emu3.modeling_emu3 import Emu3TextModel
 
 from lapla.prior import kdisk
-from lapla.vla.heads import MLP
+from lapla.vla.heads import MLP, with_heading
 from lapla.vla.model import LaPlaModel, adapt_backbone
 from lapla.vla.module import VLAModule
 from lapla.vla.sequence import IGNORE, SequenceLayout, instruction_table
@@ -276,9 +278,11 @@ class ARTokensModel(LaPlaModel):
         return self.emu.lm_head.new(h)
 
     def decode_codes(self, codes: torch.Tensor) -> torch.Tensor:
-        """(B, T) codebook indices -> (B, 1, T, 3) waypoints chained from the current pose."""
+        """(B, T) codebook indices -> (B, 1, T, 3) waypoints chained from the current pose, headed
+        along their direction of travel (the chain's own heading, which places the next token,
+        is replaced as every variant's is: :func:`lapla.vla.heads.heading_from_positions`)."""
         poses = decode_codes(codes.cpu().numpy(), self.codebook.cpu().numpy())
-        return torch.from_numpy(poses).float().to(codes.device)[:, None]
+        return with_heading(torch.from_numpy(poses)).float().to(codes.device)[:, None]
 
     # ------------------------------------------------------------------ training
     def teacher_forced(self, batch: dict, with_vqa: bool = False) -> dict:

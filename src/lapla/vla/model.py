@@ -20,7 +20,7 @@ import torch
 from peft import LoraConfig, inject_adapter_in_model
 from torch import nn
 
-from lapla.vla.heads import MLP, Perturbation, waypoints
+from lapla.vla.heads import MLP, Perturbation, waypoints, with_heading
 from lapla.vla.sequence import SequenceLayout, instruction_table
 
 M1_FEATURE_SCALE = (5.0, 5.0, 1.0)
@@ -106,9 +106,10 @@ class LaPlaModel(nn.Module):
         return z_q
 
     def decode(self, h: torch.Tensor) -> torch.Tensor:
-        """Query states (B, T, d) -> candidates (B, N, T, 3) (x, y, heading)."""
-        if self.variant == "M1":
-            return self.head(h)[:, None]
+        """Query states (B, T, d) -> candidates (B, N, T, 3) (x, y, heading; the heading is each
+        step's direction of travel, :func:`lapla.vla.heads.heading_from_positions`)."""
+        if self.variant == "M1":  # the head's third output is never read
+            return with_heading(self.head(h))[:, None]
         z = self.perturb(self.phi_fut(h))
         if self.variant == "M2":
             feats = self.decoder(z) * self.prior.feature_scale

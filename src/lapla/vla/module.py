@@ -255,8 +255,11 @@ def trainer_accelerator(accelerator: str):
     return accelerator
 
 
-def prepare_checkpoints(directory: str | Path, expected_hash: str, log=print) -> Path | None:
-    """The ``last.ckpt`` to resume from, or None after clearing a folder of another config."""
+def prepare_checkpoints(directory: str | Path, expected_hash: str, log=print, notes: dict | None = None) -> Path | None:
+    """The ``last.ckpt`` to resume from, or None after clearing a folder of another config. A
+    ``last.ckpt`` of this config that does not load as plain tensors (weights-only: a planted
+    pickle, a truncated file) is set aside as ``last.ckpt.rejected`` with one line naming it, and
+    the run starts fresh; ``notes["checkpoint_rejected"]`` then names the file."""
     directory = Path(directory)
     last = directory / LAST
     if not last.is_file():
@@ -267,6 +270,19 @@ def prepare_checkpoints(directory: str | Path, expected_hash: str, log=print) ->
     except (OSError, ValueError) as e:  # missing or truncated: the checkpoint cannot be trusted
         found, step = f"unreadable sidecar ({type(e).__name__})", None
     if found == expected_hash:
+        try:
+            torch.load(last, map_location="cpu", weights_only=True)
+        except Exception as e:  # noqa: BLE001 - whatever it is, it will not be resumed from
+            import os
+
+            rejected = last.with_name(f"{LAST}.rejected")
+            os.replace(last, rejected)
+            last.with_suffix(".json").unlink(missing_ok=True)
+            log(f"finetune: {last} is not a loadable weights-only checkpoint ({type(e).__name__}): set aside as "
+                f"{rejected.name}, starting fresh")
+            if notes is not None:
+                notes["checkpoint_rejected"] = str(rejected)
+            return None
         log(f"finetune: resuming from {last} (step {step}, config {expected_hash})")
         return last
     log(f"finetune: {last} is from another config ({found} != {expected_hash}): starting fresh")
@@ -339,10 +355,11 @@ def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(
     config = run_config(params, layout, seed, prior.artifact_sha256, digest)
     chash = config_hash(config)
     ckpt_dir = Path(params.checkpoints)
+    notes: dict = {}
     if grouped:  # rank 0 decides (and clears another config's checkpoints), the others follow
-        resume = broadcast_object(prepare_checkpoints(ckpt_dir, chash, log=log) if is_rank_zero() else None)
+        resume = broadcast_object(prepare_checkpoints(ckpt_dir, chash, log=log, notes=notes) if is_rank_zero() else None)
     else:
-        resume = prepare_checkpoints(ckpt_dir, chash, log=log)
+        resume = prepare_checkpoints(ckpt_dir, chash, log=log, notes=notes)
     if resume is None:
         log(f"finetune: training from scratch (config {chash})")
     t0 = time.perf_counter()
@@ -391,6 +408,7 @@ def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(
             "prior_path": prior_path, "prior": prior, "config": config, "config_hash": chash,
             "train_enc": train_enc, "val_enc": val_enc, "val_rows": val_rows, "datamodule": dm, "counts": counts,
             "train_seconds": train_seconds, "backbone_seconds": t_backbone, "resumed": resume is not None,
+            "checkpoint_rejected": notes.get("checkpoint_rejected", ""),
             "global_step": trainer.global_step, "world_size": trainer.world_size,
             "callback_metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
 

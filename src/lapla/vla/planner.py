@@ -18,7 +18,8 @@ one prefill + T-1 KV-cached steps, N = 1) and returns ``candidates`` (N, T, 3) a
 ``vla.select``: ``score`` (default; the candidate the learned selector phi_score ranks first),
 ``medoid`` (the candidate with the smallest mean L2 distance to the other candidates), ``mean``, or
 ``first`` (candidate 0, the deterministic mode's only one); every choice but ``mean`` is a decoded,
-kinematically consistent candidate. The oracle selector lives in evaluation.
+kinematically consistent candidate. Every pose's heading is the direction of travel into it
+(:func:`lapla.vla.heads.heading_from_positions`). The oracle selector lives in evaluation.
 """
 
 from __future__ import annotations
@@ -52,6 +53,13 @@ def artifact_digest(directory: str | Path) -> str:
     return total.hexdigest()
 
 
+def artifact_metrics(metrics: dict | None) -> dict:
+    """The metrics an exported planner keeps: what the model is, not how its run went (timings and
+    whether it resumed stay in the report and the MLflow run), so the same weights give the same
+    artifact digest whether a fine-tune ran through or was killed and resumed."""
+    return {k: v for k, v in (metrics or {}).items() if not (k.endswith("_seconds") or k == "resumed")}
+
+
 def export_planner(result: dict, params, layout, directory: str | Path, metrics: dict | None = None) -> dict:
     from lapla.prior.frozen import resolve
 
@@ -64,7 +72,7 @@ def export_planner(result: dict, params, layout, directory: str | Path, metrics:
         shutil.copytree(resolve(result["prior_path"]), tmp / "prior")
         config = {"vla": params.model_dump(), "layout": json.loads(layout.to_json()), "sequence": model.seq.to_dict(),
                   "n_visual": model.seq.n_visual, "config_hash": result["config_hash"],
-                  "prior_sha256": result["prior"].artifact_sha256, "backbone": spec, "metrics": metrics or {},
+                  "prior_sha256": result["prior"].artifact_sha256, "backbone": spec, "metrics": artifact_metrics(metrics),
                   "parameters": result["counts"], "extra": getattr(model, "export_extra", lambda: {})()}
         (tmp / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True, default=str))
     return config

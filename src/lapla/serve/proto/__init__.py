@@ -22,8 +22,9 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[2]  # the folder that holds the `lapla` package
 PROTOS = ("common.proto", "egodriver.proto")
-# The version of this repository's protocol files (VersionId.grpc_api_version).
-API_VERSION = (0, 1, 0)
+# The AlpaSim release whose protocol these files follow (alpasim_grpc 0.54.0): VersionId.grpc_api_version,
+# the value AlpaSim's runtime compares with its own API_VERSION_MESSAGE.
+API_VERSION = (0, 54, 0)
 
 
 def _outputs() -> list[Path]:
