@@ -30,6 +30,7 @@ $(STAMP): requirements.lock pyproject.toml
 	rm -f $(VENV)/.installed-* && touch $@
 
 repro: install
+	$(VENV)/bin/lapla params check  # every section, before DVC touches an output
 	PATH=$(abspath $(VENV))/bin:$$PATH dvc repro
 
 test: install

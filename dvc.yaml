@@ -13,14 +13,18 @@ stages:
       - base.seed
       - extract
     outs:
-      - data/extract
+      - data/extract:
+          persist: true
     metrics:
       - reports/extract/metrics.json:
+          persist: true
           cache: false
       - reports/extract/mlflow_run.json:
+          persist: true
           cache: false
     plots:
       - reports/extract/samples.png:
+          persist: true
           cache: false
 
   prior:
@@ -42,14 +46,18 @@ stages:
       - extract.layout
       - prior
     outs:
-      - models/prior
+      - models/prior:
+          persist: true
     metrics:
       - reports/prior/metrics.json:
+          persist: true
           cache: false
       - reports/prior/mlflow_run.json:
+          persist: true
           cache: false
     plots:
       - reports/prior/curve.csv:
+          persist: true
           cache: false
 
   quantizers:
@@ -78,9 +86,11 @@ stages:
       - quantizers
     outs:
       - reports/quantizers/${item.method}-${item.size}/result.json:
+          persist: true
           cache: false
     metrics:
       - reports/quantizers/${item.method}-${item.size}/mlflow_run.json:
+          persist: true
           cache: false
 
   quantization_report:
@@ -91,14 +101,18 @@ stages:
       - reports/quantizers
     outs:
       - reports/prior/quantization.md:
+          persist: true
           cache: false
     metrics:
       - reports/prior/quantization.json:
+          persist: true
           cache: false
       - reports/quantization_report/mlflow_run.json:
+          persist: true
           cache: false
     plots:
       - reports/prior/spiral.png:
+          persist: true
           cache: false
 
   freeze:
@@ -113,11 +127,14 @@ stages:
       - prior.output
       - freeze
     outs:
-      - models/prior_frozen
+      - models/prior_frozen:
+          persist: true
     metrics:
       - reports/freeze/metrics.json:
+          persist: true
           cache: false
       - reports/freeze/mlflow_run.json:
+          persist: true
           cache: false
 
   finetune:
@@ -143,11 +160,14 @@ stages:
     outs:
       - models/finetune:
           persist: true
-      - models/planner
+      - models/planner:
+          persist: true
     metrics:
       - reports/finetune/metrics.json:
+          persist: true
           cache: false
       - reports/finetune/mlflow_run.json:
+          persist: true
           cache: false
 
   finetune_ar_tokens:              # the AutoVLA-style baseline: same vla settings, variant ar_tokens
@@ -173,11 +193,14 @@ stages:
     outs:
       - models/finetune_ar_tokens:
           persist: true
-      - models/planner_ar_tokens
+      - models/planner_ar_tokens:
+          persist: true
     metrics:
       - reports/finetune_ar_tokens/metrics.json:
+          persist: true
           cache: false
       - reports/finetune_ar_tokens/mlflow_run.json:
+          persist: true
           cache: false
 
   eval_open:
@@ -196,15 +219,20 @@ stages:
       - eval_open
     metrics:
       - reports/eval_open/metrics.json:
+          persist: true
           cache: false
       - reports/eval_open/mlflow_run.json:
+          persist: true
           cache: false
     outs:
       - reports/eval_open/table.md:
+          persist: true
           cache: false
-      - models/baselines            # eval_open.baselines_output: constant_velocity/, ego_mlp/ (closed-loop rows)
+      - models/baselines:            # eval_open.baselines_output: constant_velocity/, ego_mlp/ (closed-loop rows)
+          persist: true
     plots:
       - reports/eval_open/bev:
+          persist: true
           cache: false
 
   eval_closed:                     # closed loop: one shard of one row (a planner through `lapla serve`, or the IDM expert)
@@ -232,8 +260,10 @@ stages:
       - eval_closed
     outs:
       - reports/eval_closed/shards/${item.planner}-${item.shard}:
+          persist: true
           cache: false
-      - reports/eval_closed/gifs/${item.planner}-${item.shard}   # rollout GIFs: DVC cache, not git
+      - reports/eval_closed/gifs/${item.planner}-${item.shard}:   # rollout GIFs: DVC cache, not git
+          persist: true
 
   eval_closed_report:              # merge the shards; fails naming any missing shard or scenario
     cmd: python pipeline/eval_closed_report.py
@@ -250,13 +280,17 @@ stages:
       - eval_closed
     metrics:
       - reports/eval_closed/metrics.json:
+          persist: true
           cache: false
       - reports/eval_closed/mlflow_run.json:
+          persist: true
           cache: false
     outs:
       - reports/eval_closed/table.md:
+          persist: true
           cache: false
       - reports/eval_closed/scenarios.csv:
+          persist: true
           cache: false
 
   register:                        # lapla-planner version @candidate, after both evaluations
@@ -273,8 +307,10 @@ stages:
       - register
     metrics:
       - reports/register/candidate.json:
+          persist: true
           cache: false
       - reports/register/mlflow_run.json:
+          persist: true
           cache: false
 
   promote:                         # the last stage: @champion moves only when the gates pass
@@ -290,8 +326,10 @@ stages:
       - promote
     metrics:
       - reports/register/decision.json:
+          persist: true
           cache: false
       - reports/promote/mlflow_run.json:
+          persist: true
           cache: false
 
 plots:

@@ -267,6 +267,20 @@ def test_gate_refuses_over_the_limits(project, client):
                          version=v, dry_run=True)["decision"] == "would promote"
 
 
+def test_refusing_the_champion_itself_keeps_the_decision_that_made_it(project, client):
+    """Re-judging the champion with gates it no longer passes refuses it, but its decision tags stay
+    the ones that made it champion (the refusal is logged beside them) and the alias stays."""
+    current = champion(client)
+    tags = client.get_model_version(NAME, current).tags
+    decision = promo.promote(client, NAME, gates(max_open_l2_3s=0.01), version=current)
+    assert decision["decision"] == "refused (stays champion)" and not decision["promoted"]
+    assert champion(client) == current
+    after = client.get_model_version(NAME, current).tags
+    for key in ("decision", "reasons", "checks", "time"):
+        assert after[f"lapla.promotion.{key}"] == tags[f"lapla.promotion.{key}"], key
+    assert "refused" in after["lapla.promotion.rejudged"] and "limit 0.01 m" in after["lapla.promotion.rejudged"]
+
+
 def test_dry_run_moves_nothing(project, client, tmp_path):
     v = add_version(client, sr=95.0)
     decision = promo.promote(client, NAME, gates(), version=v, dry_run=True, decision_path=tmp_path / "d.json")

@@ -498,3 +498,35 @@ def test_buffered_logger_resends_what_the_async_queue_gave_up_on(monkeypatch):
     answers[:] = [ConnectionError("down")] * 3
     with pytest.raises(MlflowException, match="could not be sent to http://127.0.0.1:1 within 0 s"):
         client.drain(timeout=0)
+
+
+def test_runs_of_a_killed_process_are_marked_killed_and_linked(shared, monkeypatch):
+    """A run left RUNNING by a process that is gone (kill -9) is set KILLED by the next stage that
+    starts, which links to it when it is the same stage; runs of live processes and of other hosts
+    are left alone."""
+    import psutil
+
+    from lapla.tracking.pipeline import PROCESS_TAG, process_tag
+
+    root, base, params, store = shared
+    client = local_client(store)
+    with stage_run("extract", base, params) as first:  # creates the experiment if needed
+        pass
+    exp = first.info.experiment_id
+    host, me = socket.gethostname(), psutil.Process()
+    stage = f"finetune-{uuid.uuid4().hex[:6]}"
+    gone = client.create_run(exp, tags={PROCESS_TAG: f"{host}:{me.pid}:{me.create_time() - 100:.2f}",  # pid reused
+                                        "dvc.stage": stage})
+    live = client.create_run(exp, tags={PROCESS_TAG: process_tag(), "dvc.stage": stage})
+    elsewhere = client.create_run(exp, tags={PROCESS_TAG: "another-host:1:1.00", "dvc.stage": stage})
+    monkeypatch.setenv("DVC_STAGE", stage)
+    with stage_run("finetune", base, params) as run:
+        pass
+    got = client.get_run(gone.info.run_id)
+    assert got.info.status == "KILLED" and "is gone" in got.data.tags["lapla.killed"]
+    assert client.get_run(live.info.run_id).info.status == "RUNNING"
+    assert client.get_run(elsewhere.info.run_id).info.status == "RUNNING"
+    new = client.get_run(run.info.run_id)
+    assert new.data.tags["lapla.resumes_run"] == gone.info.run_id and new.data.tags[PROCESS_TAG] == process_tag()
+    for r in (live, elsewhere):
+        client.set_terminated(r.info.run_id, "FINISHED")

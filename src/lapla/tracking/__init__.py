@@ -178,7 +178,11 @@ def stage_run(stage: str, base, params: Mapping, record_dir: str | Path | None =
     if found:
         parent_id = pipeline.open_parent(client, experiment_id, *found, common, _pipeline_params())
         pipeline.verify_children(client, experiment_id, parent_id)
-    tags = {"lapla.stage": stage, "dvc.stage": addressing, **common}
+    killed = pipeline.mark_dead_runs(client, experiment_id)  # runs a kill -9 left RUNNING
+    tags = {"lapla.stage": stage, "dvc.stage": addressing, pipeline.PROCESS_TAG: pipeline.process_tag(), **common}
+    before = [r for r in killed if r.data.tags.get("dvc.stage") == addressing]
+    if before:  # this run takes over from a killed run of the same stage (a resumed fine-tune, a rerun)
+        tags["lapla.resumes_run"] = max(before, key=lambda r: r.info.start_time).info.run_id
     tags.update(lineage.start_tags() if lineage else {"lapla.lineage": "none: not a stage of a DVC project here"})
     ok = False
     try:

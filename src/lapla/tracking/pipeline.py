@@ -8,6 +8,10 @@ key, logging the whole params.yaml flat); every stage nests its run under it and
 updates the parent's ``lapla.stages_ran`` / ``lapla.stages_cached`` / ``lapla.stages_failed`` tags
 (cached: the project's stages that have not run in this execution; stages DVC skips start no
 process, so they log nothing) and its status. A stage started outside DVC has no parent.
+
+Each stage run carries ``lapla.process`` (host, pid, start time). A stage that starts first marks
+the runs left RUNNING by a process that is gone (:func:`mark_dead_runs`: ``kill -9``, a crash) as
+KILLED, and a run of the same stage that follows a killed one is tagged ``lapla.resumes_run``.
 """
 
 from __future__ import annotations
@@ -96,6 +100,51 @@ def open_parent(client: MlflowClient, experiment_id: str, key: str, command: str
     elif run.info.status != "RUNNING":
         client.update_run(run.info.run_id, status="RUNNING")
     return run.info.run_id
+
+
+PROCESS_TAG = "lapla.process"  # host:pid:start time of the process that runs a stage (or a pipeline)
+
+
+def process_tag() -> str:
+    """``host:pid:start`` of this process (the start time tells a reused pid apart)."""
+    import psutil
+
+    return f"{socket.gethostname()}:{os.getpid()}:{psutil.Process().create_time():.2f}"
+
+
+def _alive(tag: str) -> bool | None:
+    """Whether the process of a ``host:pid:start`` tag still runs (None: another host, unknown)."""
+    import psutil
+
+    try:
+        host, pid, start = tag.split(":")[:3]
+        pid, start = int(pid), float(start)
+    except ValueError:
+        return None
+    if host != socket.gethostname():
+        return None
+    try:
+        return abs(psutil.Process(pid).create_time() - start) < 0.05
+    except psutil.Error:
+        return False
+
+
+def mark_dead_runs(client: MlflowClient, experiment_id: str) -> list:
+    """Set every RUNNING run of this experiment whose process is gone (a ``kill -9``, a machine that
+    rebooted: its stage process for a stage run, its ``dvc`` process for a pipeline parent; this
+    host's runs only) to KILLED, tagged ``lapla.killed`` with when and why; returns those runs."""
+    runs = client.search_runs([experiment_id], filter_string="attributes.status = 'RUNNING'", max_results=1000)
+    dead = []
+    for run in runs:
+        tags = run.data.tags
+        tag = tags.get(PROCESS_TAG) or (tags.get(KEY_TAG) if KEY_TAG in tags else None)
+        if not tag or _alive(tag) is not False:
+            continue
+        note = f"process {tag} is gone; marked KILLED on {time.strftime('%Y-%m-%d %H:%M:%S')} by {process_tag()}"
+        client.set_tag(run.info.run_id, "lapla.killed", note)
+        client.set_terminated(run.info.run_id, "KILLED")
+        dead.append(run)
+    return dead
 
 
 def stage_done(client: MlflowClient, parent_id: str, stage: str, stages: list[str], ok: bool) -> None:

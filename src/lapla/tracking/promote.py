@@ -200,12 +200,18 @@ def promote(client: MlflowClient, name: str, gates, version=None, candidate_alia
                     "candidate": _version_summary(candidate), "champion": _version_summary(champion),
                     "champion_before": before, "champion_after": int(candidate.version) if promoted else before,
                     "gates": gates.model_dump(), "time": stamp}
+        rejudged = not passed and champion is not None and champion.version == candidate.version
+        if rejudged:  # the champion itself judged again and refused: it stays champion, its decision stands
+            decision["decision"] = "refused (stays champion)"
         if not dry_run:
             v = candidate.version
-            for key, value in {"decision": decision["decision"], "reasons": "; ".join(reasons),
-                               "checks": json.dumps(checks, sort_keys=True), "time": stamp,
-                               "champion_before": str(before) if before is not None else "none"}.items():
-                client.set_model_version_tag(name, v, PREFIX + key, value)
+            if rejudged:
+                client.set_model_version_tag(name, v, PREFIX + "rejudged", f"{stamp}: refused: {'; '.join(reasons)}")
+            else:
+                for key, value in {"decision": decision["decision"], "reasons": "; ".join(reasons),
+                                   "checks": json.dumps(checks, sort_keys=True), "time": stamp,
+                                   "champion_before": str(before) if before is not None else "none"}.items():
+                    client.set_model_version_tag(name, v, PREFIX + key, value)
             if promoted:
                 client.set_model_version_tag(name, v, PREFIX + "previous_champion",
                                              str(before) if before is not None else "none")
