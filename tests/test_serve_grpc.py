@@ -363,3 +363,29 @@ def test_real_process_serves_and_stops_gracefully_on_sigterm(planner_dir, planne
     assert "lapla serve: stopped" in srv.stderr_tail()
     with pytest.raises(RuntimeError, match="(?s)exited with code 2 before it was ready.*unrecognized arguments"):
         ServerProcess(planner_dir, env=venv_env(), extra_args=["--no-such-option"]).start()
+
+
+def test_memory_stays_flat_over_many_sessions(client, planner):
+    """A bounded soak: 400 sessions opened, fed, driven (every tenth closed without a drive) and
+    closed one after another; the server's RSS after the first 100 and after all 400 differ by less
+    than 16 MB (the server runs in this process)."""
+    import gc
+
+    import psutil
+
+    me = psutil.Process()
+
+    def soak(first: int, n: int):
+        for i in range(first, first + n):
+            uuid = f"soak-{i}"
+            now = ready_session(client, planner, uuid, offset=(float(i), 0.0), steps=2)
+            if i % 10:
+                assert client.drive(uuid, now).ready
+            client.close_session(uuid)
+        gc.collect()
+        return me.memory_info().rss
+
+    warm = soak(0, 100)
+    after = soak(100, 300)
+    print(f"RSS {warm / 2**20:.1f} MB after 100 sessions, {after / 2**20:.1f} MB after 400")
+    assert after - warm < 16 * 2**20, f"RSS grew {(after - warm) / 2**20:.1f} MB over 300 sessions"
