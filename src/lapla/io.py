@@ -1,4 +1,5 @@
-"""Atomic writes: a failed stage never leaves a half-written output or destroys the last good one."""
+"""Atomic writes: a failed stage never leaves a half-written output or destroys the last good one;
+safe reads of weights that name the file when it is damaged."""
 
 from __future__ import annotations
 
@@ -43,3 +44,21 @@ def atomic_file(target: str | Path, mode: str = "w") -> Iterator:
         os.replace(tmp, target)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+class DamagedFile(ValueError):
+    """A file that exists but cannot be read as what it should be (truncated, corrupted)."""
+
+
+def load_safetensors(path: str | Path) -> dict:
+    """The tensors of a safetensors file; :class:`DamagedFile` naming the file when it is truncated
+    or is not one (safetensors never unpickles, so nothing in the file runs)."""
+    from safetensors.torch import load_file
+
+    try:
+        return load_file(str(path))
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # noqa: BLE001 - SafetensorError, OSError: all mean the same here
+        raise DamagedFile(f"{path}: not a readable safetensors file ({type(e).__name__}: {e}); restore it "
+                          "(`dvc checkout`, or re-run the stage that wrote it)") from None

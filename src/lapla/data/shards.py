@@ -20,6 +20,7 @@ previous one.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 from collections.abc import Iterable, Iterator
@@ -29,7 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from lapla.data.schema import TRAJECTORY_SCHEMA, Frame, Layout
-from lapla.io import atomic_file
+from lapla.io import DamagedFile, atomic_file
 
 ROW_GROUP_ROWS = 32
 COMPRESSION = "zstd"
@@ -79,15 +80,51 @@ def shard_paths(root: str | Path, split: str | None = None) -> list[Path]:
     return [p for s in splits for p in sorted((base / s).glob("shard-*.parquet"))]
 
 
+@contextlib.contextmanager
+def _reading(path: Path):
+    """Turn Parquet's errors on a damaged file into :class:`lapla.io.DamagedFile` naming it."""
+    try:
+        yield
+    except (pa.ArrowException, OSError) as e:
+        if isinstance(e, FileNotFoundError):
+            raise
+        raise DamagedFile(f"{path}: not a readable Parquet shard ({type(e).__name__}: {e}); restore the dataset "
+                          "(`dvc checkout data/extract`, or `dvc repro -f extract`)") from None
+
+
+def verify_manifest(root: str | Path) -> None:
+    """Check every data file of a dataset directory against its ``manifest.json`` sha256 (a
+    truncated or corrupted shard, a file added or removed): :class:`lapla.io.DamagedFile` naming
+    the first that differs. A directory without a manifest is not checked."""
+    root = Path(root)
+    manifest = root / "manifest.json"
+    if not manifest.is_file():
+        return
+    try:
+        files = json.loads(manifest.read_text())["files"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise DamagedFile(f"{manifest}: not a dataset manifest ({type(e).__name__}: {e})") from None
+    found = {str(p.relative_to(root)) for p in root.rglob("*.parquet")}
+    for rel in sorted(set(files) | found):
+        if rel not in files or rel not in found:
+            raise DamagedFile(f"{root / rel}: {'not in' if rel not in files else 'missing, listed in'} {manifest.name}")
+        if file_sha256(root / rel) != files[rel]:
+            raise DamagedFile(f"{root / rel}: its sha256 differs from {manifest.name} (a truncated or corrupted file); "
+                              "restore the dataset (`dvc checkout data/extract`, or `dvc repro -f extract`)")
+
+
 def read_layout(path: str | Path) -> Layout:
-    """The layout stored in a shard file, or in the first shard of a dataset directory."""
+    """The layout stored in a shard file, or in the first shard of a dataset directory (whose files
+    are first checked against its manifest: :func:`verify_manifest`)."""
     path = Path(path)
     if path.is_dir():
+        verify_manifest(path)
         shards = shard_paths(path)
         if not shards:
             raise FileNotFoundError(f"{path} holds no frame shards (expected frames/<split>/shard-*.parquet)")
         path = shards[0]
-    meta = pq.read_schema(path).metadata or {}
+    with _reading(path):
+        meta = pq.read_schema(path).metadata or {}
     if b"lapla" not in meta or b'"cameras"' not in meta[b"lapla"]:
         raise ValueError(f"{path} is not a lapla frame shard: its Parquet metadata has no frame layout under 'lapla'")
     return Layout.from_json(meta[b"lapla"])
@@ -99,9 +136,12 @@ def iter_frames(root: str | Path, split: str | None = None, columns: list[str] |
     With ``columns`` set, yields plain dicts of just those columns (cheap partial reads)."""
     for path in shard_paths(root, split):
         layout = read_layout(path)
-        for batch in pq.ParquetFile(path).iter_batches(batch_size=ROW_GROUP_ROWS, columns=columns):
-            for row in batch.to_pylist():
-                yield row if columns else Frame.from_row(row, layout)
+        with _reading(path):
+            batches = pq.ParquetFile(path).iter_batches(batch_size=ROW_GROUP_ROWS, columns=columns)
+            for batch in batches:  # a damaged row group fails here, named
+                rows = batch.to_pylist()
+                for row in rows:
+                    yield row if columns else Frame.from_row(row, layout)
 
 
 def file_sha256(path: str | Path) -> str:

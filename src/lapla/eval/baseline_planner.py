@@ -169,12 +169,12 @@ class BaselinePlanner:
         model = None
         if config["name"] == "ego_mlp":
             import torch
-            from safetensors.torch import load_file
 
             from lapla.eval.baselines import EgoMLP
+            from lapla.io import load_safetensors
 
             spec = config["ego_mlp"]
-            state = load_file(str(path / WEIGHTS))
+            state = load_safetensors(path / WEIGHTS)
             model = EgoMLP(spec["d_in"], spec["future_steps"], spec["hidden"])
             model.register_buffer("scale", torch.ones(spec["d_in"]))
             model.load_state_dict(state)

@@ -5,9 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from lapla.io import DamagedFile
 from lapla.prior.features import features_from_poses, windows_from_trajectory
 
 
@@ -21,7 +23,10 @@ def load_windows(corpus_dir: str | Path, history_steps: int, future_steps: int, 
         raise FileNotFoundError(f"no trajectory corpus under {corpus_dir} (expected <source>.parquet files)")
     windows = []
     for path in files:
-        table = pq.read_table(path, columns=["source", "split", "dt", "poses"])
+        try:
+            table = pq.read_table(path, columns=["source", "split", "dt", "poses"])
+        except (pa.ArrowException, OSError) as e:
+            raise DamagedFile(f"{path}: not a readable trajectory corpus ({type(e).__name__}: {e}); re-run extract") from None
         for source, row_split, row_dt, poses in zip(*(table.column(c).to_pylist() for c in table.column_names)):
             if row_split != split or (sources and source not in sources):
                 continue

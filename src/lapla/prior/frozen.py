@@ -18,10 +18,10 @@ import json
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from lapla.data.shards import file_sha256
-from lapla.io import atomic_directory
+from lapla.io import atomic_directory, load_safetensors
 from lapla.prior.rvq_vae import PriorConfig, ResidualVQVAE
 
 WEIGHTS, CONFIG, MANIFEST = "model.safetensors", "config.json", "manifest.json"
@@ -58,8 +58,8 @@ def _build(directory: Path) -> ResidualVQVAE:
         model = ResidualVQVAE(config)
     except (TypeError, KeyError, ValueError) as e:
         raise PriorArtifactError(f"{directory / CONFIG}: not a valid prior config ({e})") from None
+    state = load_safetensors(directory / WEIGHTS)  # DamagedFile (a ValueError) naming a truncated file
     try:
-        state = load_file(str(directory / WEIGHTS))
         missing, unexpected = model.load_state_dict(state, strict=False)
     except (OSError, RuntimeError, ValueError) as e:  # unreadable file, or tensor shapes that do not fit
         raise PriorArtifactError(f"{directory / WEIGHTS}: weights do not fit the config ({str(e)[:300]})") from None

@@ -160,7 +160,12 @@ class LastCheckpoint(L.Callback):
         import os
 
         tmp = self.path.with_name(f".{self.path.name}.tmp")
-        trainer.save_checkpoint(tmp)
+        try:
+            trainer.save_checkpoint(tmp, weights_only=False)  # the optimizer and loops too: a resume needs them
+        except BaseException:  # a full disk, a kill: the previous last.ckpt stays, the partial file goes
+            if tmp.is_file():
+                tmp.unlink()
+            raise
         if trainer.is_global_zero:
             os.replace(tmp, self.path)
             # a sidecar with the config hash: deciding to resume needs no unpickling of the checkpoint

@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
-from lapla.io import atomic_directory
+from lapla.io import atomic_directory, load_safetensors
 
 TRAINED, CONFIG = "trained.safetensors", "config.json"
 
@@ -124,7 +124,7 @@ class Planner:
 
             set_codebook(np.asarray(config["extra"]["kdisk_codebook"], np.float32))
         model, _ = build_module(params, layout, backbone, tok, prior, config["n_visual"], 0)
-        model.load_trainable(load_file(str(path / TRAINED)))
+        model.load_trainable(load_safetensors(path / TRAINED))
         model.eval()
         return cls(model, params, layout, backbone, config)
 
