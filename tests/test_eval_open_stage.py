@@ -41,6 +41,16 @@ def test_rows_cover_planner_oracle_blanked_and_baselines(scored):
     info = result["planner"]
     assert info["digest"] == artifact_digest(planner) and info["variant"] == "M3" and info["candidates"] == 4
     assert info["cameras_blanked_plan_change_m"] >= 0
+    assert info["heading_vs_travel_max_rad"] < 0.05  # returned yaws follow the returned path on the val set
+
+
+def test_heading_vs_travel_measures_disagreement():
+    from lapla.eval.run_open import heading_vs_travel
+
+    t = np.arange(1, 7, dtype=np.float64)
+    straight = np.stack([3 * t, 0 * t, 0 * t], -1)[None]
+    assert heading_vs_travel(straight) == 0.0
+    assert heading_vs_travel(straight + [0, 0, 0.6]) == pytest.approx(0.6)
 
 
 def test_table_and_figures(scored, tmp_path):

@@ -67,6 +67,16 @@ def input_checks(planner, val: list[Frame], plan: np.ndarray) -> dict:
     return out
 
 
+def heading_vs_travel(plans: np.ndarray, min_step: float = 0.05) -> float:
+    """The largest |yaw - direction of travel| (rad) over the waypoints of (B, T, 3) plans whose
+    step from the previous waypoint (the origin first) is at least ``min_step``: the returned
+    headings must follow the returned path (a controller that tracks the full pose follows both)."""
+    steps = np.diff(np.concatenate([np.zeros_like(plans[:, :1, :2]), plans[..., :2]], axis=1), axis=1)
+    moving = np.linalg.norm(steps, axis=-1) >= min_step
+    err = np.abs((plans[..., 2] - np.arctan2(steps[..., 1], steps[..., 0]) + np.pi) % (2 * np.pi) - np.pi)
+    return float(err[moving].max()) if moving.any() else 0.0
+
+
 def run(params, dataset_dir: str, seed: int) -> dict:
     """Returns {"rows": [(label, result)], "by_command", "plots": [(label, frames, plans, cands)], ...}."""
     layout = read_layout(dataset_dir)
@@ -96,7 +106,8 @@ def run(params, dataset_dir: str, seed: int) -> dict:
         cands = np.stack([o["candidates"][..., :2] for o in outs])
         plan = np.stack([o["plan"][:, :2] for o in outs])
         predictions[f"LaPla {variant} (N=1 plan)"] = (plan, cands)
-        planner_info = {"variant": variant, "candidates": int(cands.shape[1]), "digest": artifact_digest(params.planner)}
+        planner_info = {"variant": variant, "candidates": int(cands.shape[1]), "digest": artifact_digest(params.planner),
+                        "heading_vs_travel_max_rad": heading_vs_travel(np.stack([o["plan"] for o in outs]))}
         if params.blank_cameras:  # the camera-use check: same frames, every view black
             blanked = np.stack([planner.plan(observation(fr), blank=True)["plan"][:, :2] for fr in val])
             predictions[f"LaPla {variant} (N=1 plan, cameras blanked)"] = (blanked, None)
