@@ -135,6 +135,26 @@ def test_stage_run_dirty_tree_and_dvc_tags(shared, monkeypatch):
         pass
     tags = local_client(store).get_run(run.info.run_id).data.tags
     assert tags["lapla.git_dirty"] == "true" and tags["dvc.dvc_exp_name"] == "brave-exp"
+    assert tags["lapla.git_dirty_files"] == "README"
+
+
+def test_pipeline_outputs_do_not_make_the_tree_dirty(shared):
+    """DVC rewrites dvc.lock and the uncached reports during a run: those changes are not dirt."""
+    root, base, params, store = shared
+    (root / "reports" / "eval").mkdir(parents=True, exist_ok=True)
+    (root / "reports" / "eval" / "metrics.json").write_text("{}\n")
+    (root / "dvc.lock").write_text("schema: '2.0'\nstages:\n  eval:\n    cmd: x\n    outs:\n"
+                                   "    - path: reports/eval/metrics.json\n      md5: 0\n")
+    git_commit_all(root)
+    (root / "reports" / "eval" / "metrics.json").write_text('{"x": 1}\n')
+    (root / "dvc.lock").write_text((root / "dvc.lock").read_text() + "\n")
+    with stage_run("extract", base, params) as run:
+        pass
+    client = local_client(store)
+    tags = client.get_run(run.info.run_id).data.tags
+    assert tags["lapla.git_dirty"] == "false" and "lapla.git_dirty_files" not in tags
+    exp = client.get_experiment(run.info.experiment_id)
+    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"  # MLflow 3 opens it on the runs
 
 
 def test_stage_run_outside_git(shared):

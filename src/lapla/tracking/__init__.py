@@ -45,15 +45,22 @@ def _is_local_store(uri: str) -> bool:
     return uri.startswith("sqlite:") or uri.startswith("file:") or "://" not in uri
 
 
+# MLflow 3's experiment kind: a model-training experiment opens on its runs table, not the GenAI overview.
+EXPERIMENT_KIND, TRAINING = "mlflow.experimentKind", "custom_model_development"
+
+
 def ensure_experiment(name: str, uri: str) -> str:
     """The id of experiment ``name``, created (with a project-local artifact root for a local
-    store) when missing."""
+    store) when missing, and tagged a model-training experiment (``mlflow.experimentKind``)."""
     mlflow.set_tracking_uri(uri)
     exp = mlflow.get_experiment_by_name(name)
-    if exp is not None:
-        return exp.experiment_id
-    location = (project_root() / "mlartifacts").as_uri() if _is_local_store(uri) else None
-    return mlflow.create_experiment(name, artifact_location=location)
+    if exp is None:
+        location = (project_root() / "mlartifacts").as_uri() if _is_local_store(uri) else None
+        experiment_id = mlflow.create_experiment(name, artifact_location=location, tags={EXPERIMENT_KIND: TRAINING})
+        return experiment_id
+    if exp.tags.get(EXPERIMENT_KIND) != TRAINING:  # MLflow 3's UI opens a training experiment on its runs
+        mlflow.MlflowClient(uri).set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND, TRAINING)
+    return exp.experiment_id
 
 
 def flatten(params: Mapping, prefix: str = "") -> dict[str, str]:
@@ -71,15 +78,35 @@ def flatten(params: Mapping, prefix: str = "") -> dict[str, str]:
     return out
 
 
+def pipeline_outputs(root: str | Path | None = None) -> set[str]:
+    """``dvc.lock`` and every output it records: the files a running pipeline rewrites itself."""
+    from lapla.tracking.lineage import read_lock
+
+    outs = {"dvc.lock"}
+    for entry in read_lock(root).values():
+        outs.update(o["path"] for o in entry.get("outs", []) if "path" in o)
+    return outs
+
+
 def git_tags() -> dict[str, str]:
-    """Commit and dirty flag of the working tree, when it is a git checkout."""
+    """Commit and dirty flag of the working tree, when it is a git checkout. Dirty counts tracked
+    files changed other than the pipeline's own outputs (``dvc.lock`` and the uncached reports DVC
+    rewrites during a run): ``lapla.git_dirty_files`` names the first few."""
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, check=True).stdout.strip()
+        top = subprocess.run(["git", "rev-parse", "--show-toplevel"], capture_output=True, text=True,
+                             check=True).stdout.strip()
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                                text=True, check=True, cwd=top).stdout
     except (OSError, subprocess.CalledProcessError):
         return {}
-    return {"mlflow.source.git.commit": commit, "lapla.git_dirty": str(bool(dirty)).lower()}
+    outs = pipeline_outputs(top)
+    changed = [line[3:].split(" -> ")[-1].strip('"') for line in status.splitlines() if line.strip()]
+    dirty = [p for p in changed if not any(p == o or p.startswith(o.rstrip("/") + "/") for o in outs)]
+    tags = {"mlflow.source.git.commit": commit, "lapla.git_dirty": str(bool(dirty)).lower()}
+    if dirty:
+        tags["lapla.git_dirty_files"] = ", ".join(dirty[:10]) + (f" (+{len(dirty) - 10})" if len(dirty) > 10 else "")
+    return tags
 
 
 def dvc_env_tags() -> dict[str, str]:
