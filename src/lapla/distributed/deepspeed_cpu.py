@@ -58,6 +58,20 @@ def use_cpu_accelerator() -> None:
     pin_accelerator("cpu", "DeepSpeedCPUStrategy")
 
 
+def deepspeed_globals_allowed(checkpoint_path):
+    """A context in which a weights-only ``torch.load`` of ``checkpoint_path`` also accepts the
+    DeepSpeed objects a ZeRO partition holds (a loss scaler), allow-listed by name; a file naming
+    any other global is refused (ValueError) before anything is unpickled."""
+    import importlib
+
+    unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(checkpoint_path)
+    foreign = [g for g in unsafe if not g.startswith("deepspeed.")]
+    if foreign:
+        raise ValueError(f"{checkpoint_path}: refusing to load objects that are not DeepSpeed's: {foreign}")
+    allowed = [getattr(importlib.import_module(m), n) for m, n in (g.rsplit(".", 1) for g in unsafe)]
+    return torch.serialization.safe_globals(allowed)
+
+
 def disable_shm_comm() -> None:
     """Keep DeepSpeed from JIT-building its CPU shared-memory comm op at ``init_distributed``."""
     import deepspeed.ops
@@ -174,16 +188,7 @@ class DeepSpeedCPUStrategy(DeepSpeedStrategy):
         if not self.single_file:
             return super().load_checkpoint(checkpoint_path, weights_only)
         checkpoint_path = self.broadcast(checkpoint_path)
-        # The ZeRO partitions hold DeepSpeed objects (a loss scaler): allow-list exactly those, by
-        # name, and load weights-only; anything else in the file is refused.
-        import importlib
-
-        unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(checkpoint_path)
-        foreign = [g for g in unsafe if not g.startswith("deepspeed.")]
-        if foreign:
-            raise ValueError(f"{checkpoint_path}: refusing to load objects that are not DeepSpeed's: {foreign}")
-        allowed = [getattr(importlib.import_module(m), n) for m, n in (g.rsplit(".", 1) for g in unsafe)]
-        with torch.serialization.safe_globals(allowed):
+        with deepspeed_globals_allowed(checkpoint_path):
             return self.checkpoint_io.load_checkpoint(checkpoint_path, weights_only=True)
 
     @property

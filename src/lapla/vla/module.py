@@ -275,8 +275,11 @@ def prepare_checkpoints(directory: str | Path, expected_hash: str, log=print, no
     except (OSError, ValueError) as e:  # missing or truncated: the checkpoint cannot be trusted
         found, step = f"unreadable sidecar ({type(e).__name__})", None
     if found == expected_hash:
-        try:
-            torch.load(last, map_location="cpu", weights_only=True)
+        try:  # the load the resume will do: weights-only, DeepSpeed's own objects allowed by name
+            from lapla.distributed.deepspeed_cpu import deepspeed_globals_allowed
+
+            with deepspeed_globals_allowed(last):
+                torch.load(last, map_location="cpu", weights_only=True)
         except Exception as e:  # noqa: BLE001 - whatever it is, it will not be resumed from
             import os
 
