@@ -182,3 +182,27 @@ def git_commit_all(cwd, message="snapshot") -> str:
     git(cwd, "add", "-A")
     git(cwd, "commit", "-q", "--allow-empty", "-m", message)
     return git(cwd, "rev-parse", "HEAD").strip()
+
+
+def dvc_project(root: Path, params: dict, extra_dirs=()) -> dict:
+    """A throwaway git + DVC project in ``root``: copies of dvc.yaml, pipeline/ and src/lapla (plus
+    ``extra_dirs`` of the repo), ``params`` as params.yaml, committed, ``dvc init`` committed.
+    Returns the environment to run in it: PYTHONPATH at the copy (the code DVC hashes is the code
+    that runs), no inherited tracking or DVC-experiment variables."""
+    import shutil
+    import subprocess
+
+    for name in ("dvc.yaml", ".gitignore", ".dvcignore"):
+        shutil.copy(REPO / name, root / name)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
+    for rel in ("pipeline", "src/lapla", *extra_dirs):
+        shutil.copytree(REPO / rel, root / rel, ignore=ignore)
+    write_params(root, params)
+    env = venv_env(PYTHONPATH=str(root / "src"), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true",
+                   DVC_NO_ANALYTICS="1")
+    for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "DVC_EXP_NAME", "DVC_EXP_BASELINE_REV"):
+        env.pop(var, None)
+    git_commit_all(root, "code")
+    subprocess.run(["dvc", "init", "-q"], cwd=root, env=env, check=True, capture_output=True)
+    git_commit_all(root, "dvc init")
+    return env

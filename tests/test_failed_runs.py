@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
 import yaml
-from conftest import REPO, git_commit_all, tiny_params, venv_env, write_params
+from conftest import REPO, dvc_project, tiny_params, write_params
 
 pytestmark = pytest.mark.slow
 
@@ -51,21 +50,8 @@ def tree_digest(root: Path, paths) -> dict[str, str]:
 @pytest.fixture(scope="module")
 def project(tmp_path_factory):
     root = tmp_path_factory.mktemp("failed-runs")
-    for name in ("dvc.yaml", ".gitignore", ".dvcignore"):
-        shutil.copy(REPO / name, root / name)
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
-    shutil.copytree(REPO / "pipeline", root / "pipeline", ignore=ignore)
-    shutil.copytree(REPO / "src" / "lapla", root / "src" / "lapla", ignore=ignore)
-    shutil.copytree(REPO / "configs", root / "configs", ignore=ignore)
     params = tiny_params()
-    write_params(root, params)
-    env = venv_env(PYTHONPATH=str(root / "src"), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true",
-                   DVC_NO_ANALYTICS="1")
-    for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "DVC_EXP_NAME", "DVC_EXP_BASELINE_REV"):
-        env.pop(var, None)
-    git_commit_all(root, "code")
-    subprocess.run(["dvc", "init", "-q"], cwd=root, env=env, check=True)
-    git_commit_all(root, "dvc init")
+    env = dvc_project(root, params, extra_dirs=("configs",))
     from dvc.repo import Repo
 
     with Repo(str(root)) as repo:

@@ -8,7 +8,6 @@ command names the extract stage."""
 from __future__ import annotations
 
 import json
-import shutil
 import sqlite3
 import subprocess
 import time
@@ -16,7 +15,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import REPO, git_commit_all, tiny_params, venv_env, write_params
+from conftest import dvc_project, git_commit_all, tiny_params, write_params
 
 pytestmark = pytest.mark.slow
 # Every command targets this stage, so stages added to dvc.yaml later do not run here.
@@ -61,20 +60,7 @@ def status_changed(repo) -> bool:
 @pytest.fixture(scope="module")
 def repo(tmp_path_factory):
     root = tmp_path_factory.mktemp("dvc-project")
-    for name in ("dvc.yaml", ".gitignore", ".dvcignore"):
-        shutil.copy(REPO / name, root / name)
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
-    shutil.copytree(REPO / "pipeline", root / "pipeline", ignore=ignore)
-    shutil.copytree(REPO / "src" / "lapla", root / "src" / "lapla", ignore=ignore)
-    write_params(root, tiny_params())
-    env = venv_env(PYTHONPATH=str(root / "src"), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true",
-                   DVC_NO_ANALYTICS="1")
-    for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "DVC_EXP_NAME", "DVC_EXP_BASELINE_REV"):
-        env.pop(var, None)
-    repo = {"root": root, "env": env}
-    git_commit_all(root, "code")
-    dvc(repo, "init", "-q")
-    git_commit_all(root, "dvc init")
+    repo = {"root": root, "env": dvc_project(root, tiny_params())}
     start = time.monotonic()
     repo["first"] = dvc(repo, "repro", STAGE)
     repo["first_seconds"] = time.monotonic() - start

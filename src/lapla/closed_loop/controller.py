@@ -33,6 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from lapla.config.eval_closed import ControllerParams
+from lapla.data.bev import wrap_angle
 
 # The gains are the eval_closed.controller params themselves (one set of defaults and bounds).
 Gains = ControllerParams
@@ -61,8 +62,7 @@ class Controller:
     def heading_error(self, t_us: float, yaw: float) -> float:
         """wrap(plan yaw ``speed_preview_s`` ahead of now - ``yaw``), radians."""
         p = self.plan
-        d = np.interp(t_us + self.g.speed_preview_s * 1e6, p[:, 0], np.unwrap(p[:, 3])) - yaw
-        return float(np.arctan2(np.sin(d), np.cos(d)))
+        return float(wrap_angle(np.interp(t_us + self.g.speed_preview_s * 1e6, p[:, 0], np.unwrap(p[:, 3])) - yaw))
 
     def steering(self, pose: tuple[float, float, float], speed: float) -> float:
         """Pure-pursuit wheel angle (radians, positive left) towards the plan's path."""

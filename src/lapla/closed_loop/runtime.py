@@ -111,6 +111,16 @@ def traffic_boxes(env) -> np.ndarray:
     return boxes(env)  # (K, 9): x, y, heading, length, width, vx, vy, category, height
 
 
+def planner_layout(planner_dir):
+    """The dataset layout stored in a planner artifact's config.json (its cameras and rig)."""
+    import json
+    from pathlib import Path
+
+    from lapla.data.schema import Layout
+
+    return Layout.from_json(json.dumps(json.loads((Path(planner_dir) / "config.json").read_text())["layout"]))
+
+
 def harness_camera_ids(layout) -> dict[str, str]:
     """{planner view: the harness camera id}: the harness names its cameras as a simulator does
     (``metadrive_<view>``), and the server maps them to the planner's views with ``--camera-map``,
@@ -129,15 +139,10 @@ class PlannerLink:
     that renders them."""
 
     def __init__(self, client, planner_dir):
-        import json
-        from pathlib import Path
-
         from lapla.data.camera_rig import CameraRig, CameraSpec
-        from lapla.data.schema import Layout
         from lapla.serve.client import cameras_from_layout
 
-        config = json.loads((Path(planner_dir) / "config.json").read_text())
-        self.layout = Layout.from_json(json.dumps(config["layout"]))
+        self.layout = planner_layout(planner_dir)
         rig = self.layout.rig if isinstance(self.layout.rig, dict) else {}
         missing = [c for c in self.layout.cameras if not isinstance(rig.get(c), dict) or "fov_deg" not in rig[c]]
         if missing:

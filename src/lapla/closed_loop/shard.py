@@ -19,7 +19,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lapla.closed_loop import scenarios as scenario_file
-from lapla.closed_loop.runtime import SIM_DT, PlannerLink, RuntimeSettings, camera_map_arg, run_scenario
+from lapla.closed_loop.runtime import SIM_DT, PlannerLink, RuntimeSettings, camera_map_arg, planner_layout, run_scenario
 from lapla.config.eval_closed import EXPERT
 
 COLUMNS = ("planner", "scenario", "map", "map_seed", "traffic_density", "duration_s", "route_m", "success",
@@ -87,11 +87,8 @@ def run_shard(params, row: str, shard: int, out_dir: str | Path, gif_dir: str | 
         # the server takes ~10 s to come up (torch, the planner): import MetaDrive (~4 s) meanwhile
         warm = threading.Thread(target=importlib.import_module, args=("metadrive.envs",), daemon=True)
         warm.start()
-        from lapla.data.schema import Layout
-
-        layout = Layout.from_json(json.dumps(json.loads((Path(planner_dir) / "config.json").read_text())["layout"]))
-        server = ServerProcess(planner_dir, host="127.0.0.1", port=0,
-                               extra_args=["--camera-map", camera_map_arg(layout)])  # the harness's camera ids
+        server = ServerProcess(planner_dir, host="127.0.0.1", port=0,  # under the harness's camera ids
+                               extra_args=["--camera-map", camera_map_arg(planner_layout(planner_dir))])
         try:  # not `with`: an interrupt while the server starts up must stop it too
             server.start()
             warm.join()

@@ -122,14 +122,13 @@ def resample_plan(plan: np.ndarray, dt: float, rate_hz: float) -> tuple[np.ndarr
     n = int(math.floor(steps * dt * rate_hz + 1e-9))
     new = np.arange(1, n + 1) / rate_hz
     knots = np.r_[0.0, taus]
-    full = np.concatenate([np.zeros(plan.shape[:-2] + (1, 3)), plan], axis=-2).reshape(-1, steps + 1, 3)
-    full[..., 2] = np.unwrap(full[..., 2], axis=-1)
-    out = np.stack([np.stack([np.interp(new, knots, f[:, i]) for i in range(3)], 1) for f in full])
+    full = np.concatenate([np.zeros(plan.shape[:-2] + (1, 2)), plan[..., :2]], axis=-2).reshape(-1, steps + 1, 2)
+    xy = np.stack([np.stack([np.interp(new, knots, f[:, i]) for i in range(2)], 1) for f in full])
     import torch
 
-    from lapla.vla.heads import heading_from_positions
+    from lapla.vla.heads import with_heading
 
-    out[..., 2] = heading_from_positions(torch.from_numpy(out[..., :2])).numpy()  # the resampled path's own
+    out = with_heading(torch.from_numpy(xy)).numpy()  # headings: the resampled path's own
     return new, out.reshape(plan.shape[:-2] + (n, 3))
 
 
@@ -276,16 +275,17 @@ class DriveSession:
                           for role, cam in feeds.items() if cam is not None}
         except CameraMapError as e:
             raise InvalidRequest(str(e)) from None
-        self.missing = [role for role, cam in feeds.items() if cam is None]
-        self.black = {role: np.zeros((by_role[role].height, by_role[role].width, 3), np.uint8) for role in self.missing}
+        self.black = {role: np.zeros((by_role[role].height, by_role[role].width, 3), np.uint8)  # missing views
+                      for role, cam in feeds.items() if cam is None}
         self.notes = {"cameras": {role: v.info for role, v in self.views.items()}}
-        if self.missing:
-            self.notes["missing_cameras"] = list(self.missing)
+        if self.black:
+            self.notes["missing_cameras"] = list(self.black)
         self._roles_of: dict[str, list[str]] = {}
         for role, view in self.views.items():
             self._roles_of.setdefault(view.source.logical_id, []).append(role)
         self._frames: dict[str, list] = {c: [] for c in self.required}  # (frame_end_us, view), time-ordered
-        self._frame_times: dict[str, set[int]] = {}  # per session camera: the stored frames' times
+        self._frame_times: dict[str, set[int]] = {}  # per session camera: its recent frames' times
+        self.keep_frames_us = self.history_frames * self.dt_us + self.tolerance_us + int(self.settings.keep_margin_s * 1e6)
         self._times: list[int] = []  # ego poses, time-ordered
         self._poses: list[tuple[float, float, float, float]] = []  # x, y, z, yaw (local)
         self._speed = 0.0
@@ -339,20 +339,16 @@ class DriveSession:
             if end in stored:
                 raise InvalidRequest(f"{logical_id}: a frame with frame_end_us {end} was already submitted")
             stored.add(end)
-            newest = None
+            horizon = max(stored) - self.keep_frames_us  # older frames can no longer be picked
+            stored.difference_update([t for t in stored if t < horizon])
             for role, view in views:
                 cache = self._frames[role]
                 bisect.insort(cache, (end, view), key=lambda f: f[0])
-                newest = cache[-1][0]
-                horizon = newest - self.history_frames * self.dt_us - self.tolerance_us - int(self.settings.keep_margin_s * 1e6)
                 drop = 0
                 while len(cache) - drop > 1 and (cache[drop][0] < horizon
                                                  or len(cache) - drop > self.settings.max_frames_per_camera):
                     drop += 1
                 del cache[:drop]
-            if newest is not None:
-                horizon = newest - self.history_frames * self.dt_us - self.tolerance_us - int(self.settings.keep_margin_s * 1e6)
-                stored.difference_update([t for t in stored if t < horizon])
 
     def add_egomotion(self, poses, linear_velocity=None, linear_acceleration=None, angular_velocity=None) -> None:
         """Ego poses ``[(t_us, x, y, z, yaw), ...]`` in the local frame, strictly time-ordered; the

@@ -137,7 +137,7 @@ def mark_dead_runs(client: MlflowClient, experiment_id: str) -> list:
     dead = []
     for run in runs:
         tags = run.data.tags
-        tag = tags.get(PROCESS_TAG) or (tags.get(KEY_TAG) if KEY_TAG in tags else None)
+        tag = tags.get(PROCESS_TAG) or tags.get(KEY_TAG)
         if not tag or _alive(tag) is not False:
             continue
         note = f"process {tag} is gone; marked KILLED on {time.strftime('%Y-%m-%d %H:%M:%S')} by {process_tag()}"

@@ -262,8 +262,9 @@ def trainer_accelerator(accelerator: str):
 
 def prepare_checkpoints(directory: str | Path, expected_hash: str, log=print, notes: dict | None = None) -> Path | None:
     """The ``last.ckpt`` to resume from, or None after clearing a folder of another config. A
-    ``last.ckpt`` of this config that does not load as plain tensors (weights-only: a planted
-    pickle, a truncated file) is set aside as ``last.ckpt.rejected`` with one line naming it, and
+    ``last.ckpt`` of this config that the weights-only load would refuse (a planted pickle naming
+    other globals, a truncated or unreadable file: its pickle's globals are read, nothing is
+    unpickled or loaded) is set aside as ``last.ckpt.rejected`` with one line naming it, and
     the run starts fresh; ``notes["checkpoint_rejected"]`` then names the file."""
     directory = Path(directory)
     last = directory / LAST
@@ -275,11 +276,10 @@ def prepare_checkpoints(directory: str | Path, expected_hash: str, log=print, no
     except (OSError, ValueError) as e:  # missing or truncated: the checkpoint cannot be trusted
         found, step = f"unreadable sidecar ({type(e).__name__})", None
     if found == expected_hash:
-        try:  # the load the resume will do: weights-only, DeepSpeed's own objects allowed by name
+        try:  # what the resume's weights-only load allows (DeepSpeed's objects by name), read without loading
             from lapla.distributed.deepspeed_cpu import deepspeed_globals_allowed
 
-            with deepspeed_globals_allowed(last):
-                torch.load(last, map_location="cpu", weights_only=True)
+            deepspeed_globals_allowed(last)
         except Exception as e:  # noqa: BLE001 - whatever it is, it will not be resumed from
             import os
 
