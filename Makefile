@@ -22,10 +22,7 @@ system-deps:
 	fi
 
 $(STAMP): requirements.lock pyproject.toml
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -r requirements.lock
-	$(PY) -m pip install -q --no-deps -e .
+	scripts/install.sh $(VENV) $(PYTHON)  # uv with pip's index settings; pip where uv fails
 	$(PY) -c "import lapla.serve.proto as p; p.generate(force=True)"  # gRPC stubs of the driver service
 	rm -f $(VENV)/.installed-* && touch $@
 
