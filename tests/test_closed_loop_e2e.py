@@ -81,6 +81,7 @@ def test_planner_shard_drove_through_the_server(project):
         assert r["planner_fps"] > 0
     timing = json.loads((d / "timing.json").read_text())
     assert timing["planner_digest"] == artifact_digest(project["planner"])
+    assert timing["workers"] == 2 and timing["scenarios"] == ["s0", "s1"]  # one scenario per process, merged in order
     assert len(timing["drive_s"]) == len(timing["plan_s"]) == 10 and timing["server_start_s"] > 0
     assert all(p <= dr for p, dr in zip(timing["plan_s"], timing["drive_s"]))  # the planner runs inside the drive RPC
     from PIL import Image
@@ -145,7 +146,8 @@ def test_expert_reproduces_the_versioned_route():
 
 def test_lapla_eval_closed_scores_rows_on_any_scenario_file(project):
     """`lapla eval closed` (tuning on other scenario files): the planner and the expert on the
-    fixture's file, two shards at once, rows identical to the stage's."""
+    fixture's file, two shards of one process each at once, rows identical to the stage's (one
+    shard over two worker processes)."""
     from lapla.closed_loop.shard import read_rows
 
     root, out = project["root"], project["root"] / "tune"
@@ -159,8 +161,8 @@ def test_lapla_eval_closed_scores_rows_on_any_scenario_file(project):
     mine = {r["scenario"]: r for r in read_rows(out / "lapla" / "scenarios.csv")}
     assert set(mine) == {"s0", "s1"}
     for sid, r in mine.items():  # deterministic: the same rollouts as the stage's
-        assert r["progress_m"] == pytest.approx(stage[sid]["progress_m"], abs=1e-6)
-        assert r["success"] == stage[sid]["success"]
+        same = {k: v for k, v in r.items() if k not in ("wall_s", "planner_fps")}
+        assert same == {k: v for k, v in stage[sid].items() if k not in ("wall_s", "planner_fps")}
     bad = run(root, project["env"], "-m", "lapla.cli", "eval", "closed", "--planner", "nope", "--scenarios",
               str(root / "scenarios.yaml"), "--output", str(out))
     _, err = bad.communicate(timeout=120)

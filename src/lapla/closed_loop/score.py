@@ -36,7 +36,7 @@ def score(params, planners: dict[str, str], scenarios: str, output: str, workers
 
     rows = {k: v for k, v in planners.items() if k != EXPERT}
     run_params = params.model_copy(update={"scenarios": str(scenarios), "planners": rows, "shards": workers,
-                                           "gif_scenarios": []})
+                                           "workers": 1, "gif_scenarios": []})  # the pool below is the parallelism
     out = Path(output)
     jobs = [(run_params, row, shard, out / "shards") for row in planners for shard in range(workers)]
     with mp.get_context("spawn").Pool(workers) as pool:
