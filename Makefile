@@ -9,7 +9,7 @@ DEBIAN_PACKAGES := libgl1 libglib2.0-0
 export OMP_NUM_THREADS ?= 1
 export MLFLOW_DISABLE_TELEMETRY := true
 
-.PHONY: install system-deps repro test ui exp lock clean-venv bench
+.PHONY: install system-deps repro test ui exp lock clean-venv bench check-repro
 
 install: system-deps $(STAMP)
 
@@ -39,6 +39,11 @@ exp: install
 	$(VENV)/bin/lapla params profile $(PROFILE) > .dvc/tmp/profile.args
 	xargs -a .dvc/tmp/profile.args -d '\n' printf -- '-S\n%s\n' | \
 	  PATH=$(abspath $(VENV))/bin:$$PATH xargs -d '\n' dvc exp run $(EXP_ARGS)
+
+# Rerun the whole pipeline in a throwaway clone of HEAD and compare every metric against the
+# committed one (configs/repro_tolerance.yaml); exit 1 naming each metric that moved.
+check-repro: install
+	PATH=$(abspath $(VENV))/bin:$$PATH $(PY) scripts/check_repro.py $(CHECK_ARGS)
 
 # Benchmarks (see README "Benchmarks"): reports/bench/*.json, table.md, and the README's table.
 bench: install

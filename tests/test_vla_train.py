@@ -155,6 +155,49 @@ def test_planner_export_load_and_plan(setup, trained):
         planner.plan({**obs, "images": obs["images"][:1]})
 
 
+def test_planner_tokenises_each_view_once(setup, trained):
+    """The visual-token cache: a frame's views seen again (as the history frame, or re-planned by an
+    input check) are not tokenised again, and the ids (so the plans) equal uncached tokenising."""
+    from lapla.data.images import decode_image
+    from lapla.data.shards import iter_frames
+    from lapla.vla.backbone import visual_token_ids
+    from lapla.vla.data import frame_images
+    from lapla.vla.planner import Planner, export_planner
+
+    tmp, layout, data, _ = setup
+    result, params, _ = trained
+    export_planner(result, params, layout, params.output, {"x": 1.0})
+    planner = Planner.load(params.output)
+    frames = list(iter_frames(str(data), "val"))[:3]
+    size = params.backbone.image_size
+    for frame in frames:
+        obs = {"images": frame.images, "ego_history": frame.ego_history, "command": frame.command}
+        uncached = visual_token_ids(planner.backbone, frame_images(frame.images, size)).view(1, -1)
+        assert torch.equal(planner.batch(obs)["visual_ids"], uncached)
+    n = len(frames[0].images)
+    distinct = len({bytes(im) for fr in frames for im in fr.images})  # consecutive frames share a view
+    assert planner.tokens.misses == distinct and planner.tokens.hits == 3 * n - distinct
+    hits, misses = planner.tokens.hits, planner.tokens.misses
+    obs = {"images": frames[0].images, "ego_history": frames[0].ego_history, "command": frames[0].command}
+    first = planner.plan(obs)["plan"]
+    planner.plan({**obs, "command": (int(frames[0].command) + 1) % 3})  # the command check's re-plan
+    assert (planner.tokens.hits - hits, planner.tokens.misses - misses) == (2 * n, 0)
+    np.testing.assert_array_equal(planner.plan(obs)["plan"], first)  # a cached plan is the same plan
+    # decoded arrays are keyed by content: the same pixels as another array hit, a changed pixel misses
+    arrays = [decode_image(im) for im in frames[1].images]
+    planner.batch({**obs, "images": [a.copy() for a in arrays]})
+    planner.batch({**obs, "images": [a.copy() for a in arrays]})
+    hits, misses = planner.tokens.hits, planner.tokens.misses
+    arrays[0][0, 0, 0] ^= 1
+    planner.batch({**obs, "images": arrays})
+    assert (planner.tokens.hits - hits, planner.tokens.misses - misses) == (n - 1, 1)
+    # the blank check bypasses the cache, and the cache keeps at most its size
+    before = (planner.tokens.hits, planner.tokens.misses)
+    planner.plan(obs, blank=True)
+    assert (planner.tokens.hits, planner.tokens.misses) == before
+    assert len(planner.tokens._ids) <= planner.tokens.size
+
+
 @pytest.mark.parametrize("variant", ["M1", "M2", "M3_no_vqa"])
 def test_variants_train(setup, variant):
     result, params, _ = _fit(setup, variant, variant=variant, train={"steps": 2})
