@@ -142,7 +142,7 @@ eval_closed:                       # closed loop: MetaDrive + rig, the planner t
     constant_velocity: models/baselines/constant_velocity  # the floor (eval_open's baselines, exported)
     ego_mlp: models/baselines/ego_mlp
   default: lapla                   # its aggregate is metrics.json's closed_loop
-  shards: 4                        # must match dvc.yaml's eval_closed matrix (shard: 0..3)
+  shards: 2                        # must match dvc.yaml's eval_closed matrix (shard: 0..1)
   workers: 2                       # processes per shard, each its own MetaDrive env and planner server (same rows for any number)
   replan_hz: 2.0                   # drive calls per simulated second (divides 10 Hz)
   controller:                      # pure pursuit + speed PID (lapla.closed_loop.controller)
