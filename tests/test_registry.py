@@ -111,21 +111,32 @@ def gates(**changes):
 
 
 def add_version(client, sr=None, fault=5.0, l2=1.5, digest=None, closed_digest=None, open_digest=None, closed=True):
-    """A new version of the model with v1's source and chosen evaluation tags."""
+    """A new version of the model with v1's run, chosen evaluation digests (tags) and metrics
+    (those of its own logged model, as the register stage writes them; it holds no artifact)."""
+    import mlflow
+
     v1 = client.get_model_version(NAME, "1")
     tags = {k: v for k, v in v1.tags.items() if not k.startswith("lapla.promotion.")}
     tags["lapla.artifact_digest"] = digest = digest or v1.tags["lapla.artifact_digest"]
     tags["lapla.eval_open.planner_digest"] = open_digest or digest
-    tags["open_loop/uniad/l2_3s"] = repr(l2)
+    metrics = {"open_loop/uniad/l2_3s": l2}
     if closed:
         tags["lapla.eval_closed.planner_digest"] = closed_digest or digest
-        tags["closed_loop/success_rate"] = repr(sr)
-        tags["closed_loop/fault_collision_rate"] = repr(fault)
+        metrics.update({"closed_loop/success_rate": sr, "closed_loop/fault_collision_rate": fault})
     else:
         tags["lapla.eval_closed"] = "missing"
-        for k in [k for k in tags if k.startswith(("closed_loop/", "lapla.eval_closed."))]:
-            del tags[k]
-    return str(client.create_model_version(NAME, source=v1.source, run_id=v1.run_id, tags=tags).version)
+        del tags["lapla.eval_closed.planner_digest"]
+    run = client.get_run(v1.run_id)
+    model = client.create_logged_model(run.info.experiment_id, name="planner", source_run_id=v1.run_id)
+    mlflow.log_metrics(metrics, run_id=v1.run_id, model_id=model.model_id)
+    return str(client.create_model_version(NAME, source=f"models:/{model.model_id}", run_id=v1.run_id, tags=tags,
+                                           model_id=model.model_id).version)
+
+
+def logged_model(client, version):
+    """(metrics, tags) of a version's logged model."""
+    model = client.get_logged_model(promo.logged_model_id(client.get_model_version(NAME, str(version))))
+    return {m.key: m.value for m in model.metrics}, model.tags
 
 
 def champion(client) -> str:
@@ -148,10 +159,15 @@ def test_register_stage_creates_candidate_with_lineage(project, client):
     assert tags["lapla.artifact_digest"] == project["digest"]
     assert tags["lapla.dvc_md5"] == lock_md5["models/planner"] and tags["lapla.dvc_md5"].endswith(".dir")
     assert tags["lapla.prior_sha256"] == config["prior_sha256"] and tags["lapla.variant"] == "M3"
-    assert tags["dvc.deps.reports/eval_closed/metrics.json"] == lock_md5["reports/eval_closed/metrics.json"]
-    assert float(tags["open_loop/uniad/l2_3s"]) == 1.5 and float(tags["closed_loop/success_rate"]) == 60.0
     assert tags["lapla.eval_open.planner_digest"] == tags["lapla.eval_closed.planner_digest"] == project["digest"]
-    assert not any("per_step" in k for k in tags)
+    # the metrics are the logged model's (the registry page shows them), not tags; so is the deps' lineage
+    metrics, model_tags = logged_model(client, v.version)
+    assert metrics["open_loop/uniad/l2_3s"] == 1.5 and metrics["closed_loop/success_rate"] == 60.0
+    assert not any("per_step" in k for k in metrics)
+    assert model_tags["dvc.deps.reports/eval_closed/metrics.json"] == lock_md5["reports/eval_closed/metrics.json"]
+    assert not any("/" in k and not k.startswith(("lapla.", "mlflow.")) for k in tags)  # no metric tags
+    assert not any(k.startswith("dvc.deps.") for k in tags) and len(tags) <= 20
+    assert v.description.startswith("LaPla planner `M3`, artifact") and "closed-loop SR 60.00 %" in v.description
     run_record = json.loads((root / "reports" / "register" / "mlflow_run.json").read_text())
     assert tags["lapla.register_run_id"] == run_record["run_id"]
     assert tags["lapla.pipeline_run_id"] == run_record["parent_run_id"] is not None
@@ -183,7 +199,11 @@ def test_promote_stage_sets_the_first_champion(project, client):
     assert v1.aliases == ["candidate", "champion"] or set(v1.aliases) == {"candidate", "champion"}
     assert v1.tags["lapla.promotion.decision"] == "promoted"
     assert v1.tags["lapla.promotion.previous_champion"] == "none"
-    assert any(k.startswith("lapla.promotion.log.") for k in v1.tags)
+    # the decision in the description, below the register stage's headline: every gate and its reason
+    intro, block = v1.description.split("\n\n### ", 1)
+    assert intro.startswith("LaPla planner") and "promote → **promoted**" in block.splitlines()[0]
+    assert all(f"| {c['gate']} | pass | {c['reason']} |" in block for c in decision["checks"])
+    assert "@champion: none → v1" in block
 
 
 def test_fresh_process_loads_the_champion(project, client):
@@ -231,9 +251,10 @@ def test_gate_refuses_a_worse_candidate(project, client, tmp_path):
     check = next(c for c in decision["checks"] if c["gate"] == "success_rate_vs_champion")
     assert check == {"gate": "success_rate_vs_champion", "passed": False, "reason": reason, "value": 50.0,
                      "champion": 60.0, "margin": 0.0, "champion_version": 1}
-    tags = client.get_model_version(NAME, v).tags
+    version = client.get_model_version(NAME, v)
+    tags = version.tags
     assert tags["lapla.promotion.decision"] == "refused" and tags["lapla.promotion.reasons"] == reason
-    assert json.loads(tags["lapla.promotion.checks"]) == decision["checks"]
+    assert f"| success_rate_vs_champion | **fail** | {reason} |" in version.description
     assert tags["lapla.promotion.champion_before"] == "1" and "lapla.promotion.previous_champion" not in tags
     assert json.loads((tmp_path / "d.json").read_text()) == decision
     # the margin: equal success rate passes with margin 0, not with margin 1
@@ -275,10 +296,15 @@ def test_refusing_the_champion_itself_keeps_the_decision_that_made_it(project, c
     decision = promo.promote(client, NAME, gates(max_open_l2_3s=0.01), version=current)
     assert decision["decision"] == "refused (stays champion)" and not decision["promoted"]
     assert champion(client) == current
-    after = client.get_model_version(NAME, current).tags
-    for key in ("decision", "reasons", "checks", "time"):
+    version = client.get_model_version(NAME, current)
+    after = version.tags
+    for key in ("decision", "reasons", "time"):
         assert after[f"lapla.promotion.{key}"] == tags[f"lapla.promotion.{key}"], key
     assert "refused" in after["lapla.promotion.rejudged"] and "limit 0.01 m" in after["lapla.promotion.rejudged"]
+    # the description: the re-judgement on top, the decision that made it champion kept below
+    blocks = version.description.split("\n\n### ")
+    assert "**refused (stays champion)**" in blocks[1] and "limit 0.01 m" in blocks[1]
+    assert any("**promoted**" in b for b in blocks[2:])
 
 
 def test_dry_run_moves_nothing(project, client, tmp_path):
@@ -287,6 +313,7 @@ def test_dry_run_moves_nothing(project, client, tmp_path):
     assert decision["decision"] == "would promote" and not decision["promoted"] and decision["dry_run"]
     assert champion(client) == "1"
     assert not any(k.startswith("lapla.promotion.") for k in client.get_model_version(NAME, v).tags)
+    assert not client.get_model_version(NAME, v).description
     assert json.loads((tmp_path / "d.json").read_text())["decision"] == "would promote"
 
 

@@ -1,7 +1,7 @@
 """Gated promotion of a ``lapla-planner`` version to the ``champion`` alias, and rollback.
 
-The gate reads the version's tags (written by the register stage, so any version can be judged
-from the registry alone) and passes only when
+The gate reads the version (written by the register stage, so any version can be judged from the
+registry alone) and passes only when
 
 * both evaluations are present (``lapla.eval_open`` / ``lapla.eval_closed`` = present, with their
   metrics) and scored this artifact (their planner digests equal ``lapla.artifact_digest``);
@@ -11,9 +11,11 @@ from the registry alone) and passes only when
 * open-loop UniAD L2 at 3 s <= ``promote.gates.max_open_l2_3s`` (m);
 * the version is not the champion already.
 
-Every decision, promoted or refused, with its reasons and numbers, goes to the version's tags
-(``lapla.promotion.*``, plus one ``lapla.promotion.log.<UTC time>`` entry per decision) and to the
-decision file (``reports/register/decision.json``). The alias moves last, after the tags, so a
+The gate reads the metrics from the version's logged model (``version_metrics``). Every decision,
+promoted or refused, goes to the version's description (a markdown block per decision, newest
+first: each gate with its numbers and reason, the champion before and after), to a few tags
+(``lapla.promotion.decision``, ``.reasons``, ``.time``, ``.champion_before``) and to the decision
+file (``reports/register/decision.json``). The alias moves last, after the tags, so a
 failure half-way leaves the champion where it was. A promotion (or rollback) holds a registry-wide
 lock for the model: the registered model ``<name>.promotion-lock``, whose creation is atomic in the
 tracking store (SQLite, PostgreSQL or a server), so two concurrent promotions run one after the
@@ -48,25 +50,52 @@ def _now() -> str:
     return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
-def _metric(version, key: str) -> float | None:
-    try:
-        return float(version.tags[key])
-    except (KeyError, TypeError, ValueError):
-        return None
+def logged_model_id(version) -> str | None:
+    """The logged model a version was registered from (MLflow's SQL registry keeps it as the
+    version's source, ``models:/<model id>``)."""
+    import re
+
+    if getattr(version, "model_id", None):
+        return version.model_id
+    found = re.fullmatch(r"models:/(m-[0-9a-f]+)", version.source or "")
+    return found.group(1) if found else None
 
 
-def _version_summary(version) -> dict | None:
+def version_metrics(client: MlflowClient, version) -> dict[str, float]:
+    """The evaluation metrics of a version: its logged model's metrics (the register stage logs
+    them there), else, for a version registered before that, numeric tags of the metric names."""
+    metrics: dict[str, float] = {}
+    for key, value in version.tags.items():
+        if "/" in key and not key.startswith(("lapla.", "dvc.", "mlflow.")):
+            try:
+                metrics[key] = float(value)
+            except ValueError:
+                continue
+    model_id = logged_model_id(version)
+    if model_id:
+        try:
+            logged = client.get_logged_model(model_id)
+        except MlflowException:
+            logged = None
+        for m in getattr(logged, "metrics", None) or []:
+            metrics[m.key] = float(m.value)
+    return metrics
+
+
+def _version_summary(version, metrics: dict[str, float]) -> dict | None:
     if version is None:
         return None
     return {"version": int(version.version), "artifact_digest": version.tags.get("lapla.artifact_digest"),
             "dvc_md5": version.tags.get("lapla.dvc_md5"),
-            "metrics": {k: _metric(version, k) for k in (SR, FAULT, L2) if _metric(version, k) is not None}}
+            "metrics": {k: metrics[k] for k in (SR, FAULT, L2) if k in metrics}}
 
 
-def evaluate(candidate, champion, gates) -> list[dict]:
-    """The gate's checks of ``candidate`` against ``champion`` (None: no champion yet); each
-    ``{"gate", "passed", "reason", ...numbers}``."""
+def evaluate(candidate, champion, gates, metrics: dict[str, float] | None = None,
+             champion_metrics: dict[str, float] | None = None) -> list[dict]:
+    """The gate's checks of ``candidate`` (its evaluation ``metrics``) against ``champion`` (None: no
+    champion yet; its ``champion_metrics``); each ``{"gate", "passed", "reason", ...numbers}``."""
     checks: list[dict] = []
+    metrics, champion_metrics = metrics or {}, champion_metrics or {}
 
     def check(gate: str, passed: bool, reason: str, **numbers) -> None:
         checks.append({"gate": gate, "passed": bool(passed), "reason": reason, **numbers})
@@ -74,7 +103,7 @@ def evaluate(candidate, champion, gates) -> list[dict]:
     tags = candidate.tags
     needs = {"eval_open": [L2], "eval_closed": [SR, FAULT]}
     for kind, keys in needs.items():
-        missing = [k for k in keys if _metric(candidate, k) is None]
+        missing = [k for k in keys if metrics.get(k) is None]
         present = tags.get(f"lapla.{kind}") == "present" and not missing
         check(f"{kind}_present", present, f"{kind} present" if present else
               f"{kind} missing (the version has no {', '.join(missing) or kind} recorded)")
@@ -85,21 +114,21 @@ def evaluate(candidate, champion, gates) -> list[dict]:
           "the evaluations did not score this artifact: " + ", ".join(
               f"{k} {(d or 'none')[:12]}" for k, d in scored.items()) + f" vs artifact {(digest or 'none')[:12]}",
           artifact_digest=digest, **{f"{k}_digest": d for k, d in scored.items()})
-    l2 = _metric(candidate, L2)
+    l2 = metrics.get(L2)
     if l2 is not None:
         check("open_loop_l2_3s", l2 <= gates.max_open_l2_3s,
               f"open-loop L2@3s {l2:.3f} m {'<=' if l2 <= gates.max_open_l2_3s else '>'} limit {gates.max_open_l2_3s} m",
               value=l2, limit=gates.max_open_l2_3s)
-    fault = _metric(candidate, FAULT)
+    fault = metrics.get(FAULT)
     if fault is not None:
         ok = fault <= gates.max_fault_collision_rate
         check("fault_collision_rate", ok, f"fault-collision rate {fault:.2f} % {'<=' if ok else '>'} limit "
               f"{gates.max_fault_collision_rate} %", value=fault, limit=gates.max_fault_collision_rate)
-    sr = _metric(candidate, SR)
+    sr = metrics.get(SR)
     if sr is not None:
         if champion is None:
             check("success_rate_vs_champion", True, "no champion yet", value=sr)
-        elif (champ_sr := _metric(champion, SR)) is None:
+        elif (champ_sr := champion_metrics.get(SR)) is None:
             check("success_rate_vs_champion", True, f"champion v{champion.version} has no closed-loop success rate",
                   value=sr, champion_version=int(champion.version))
         else:
@@ -163,9 +192,34 @@ def promotion_lock(client: MlflowClient, name: str, timeout: float = 120.0, stal
         client.delete_registered_model(lock)
 
 
-def _record(client: MlflowClient, name: str, version: str, decision: dict, stamp: str) -> None:
-    summary = {k: decision[k] for k in ("action", "decision", "reasons", "champion_before", "champion_after")}
-    client.set_model_version_tag(name, version, f"{PREFIX}log.{stamp}", json.dumps(summary, sort_keys=True))
+DECISION_HEADING = "### "  # each decision block of a version's description starts with one
+KEEP_DECISIONS = 20  # the description keeps the latest decisions, newest first
+
+
+def decision_markdown(decision: dict) -> str:
+    """A decision as a markdown block for the version's description: what was decided and why,
+    every gate with its numbers, the champion before and after."""
+    d = decision
+    head = f"{DECISION_HEADING}{d['time']}: {d['action']} → **{d['decision']}**"
+    lines = [head, ""]
+    if d["action"] == "rollback":
+        lines.append(f"@{d['champion_alias']} rolled back from v{d['champion_before']} to v{d['champion_after']}.")
+        return "\n".join(lines)
+    lines += ["| gate | result | why |", "|---|---|---|"]
+    lines += [f"| {c['gate']} | {'pass' if c['passed'] else '**fail**'} | {c['reason']} |" for c in d["checks"]]
+    before = "none" if d["champion_before"] is None else f"v{d['champion_before']}"
+    after = "none" if d["champion_after"] is None else f"v{d['champion_after']}"
+    lines += ["", f"@{d['champion_alias']}: {before} → {after}" + (" (dry run: nothing moved)" if d["dry_run"] else "")]
+    return "\n".join(lines)
+
+
+def _record(client: MlflowClient, name: str, version: str, decision: dict) -> None:
+    """Prepend the decision to the version's description (the registry page shows it in full)."""
+    current = (client.get_model_version(name, str(version)).description or "").strip()
+    intro, *blocks = ("\n" + current).split("\n" + DECISION_HEADING)  # intro: text above the decisions
+    blocks = [DECISION_HEADING + b.strip() for b in blocks][: KEEP_DECISIONS - 1]
+    text = "\n\n".join(x for x in [intro.strip(), decision_markdown(decision), *blocks] if x)
+    client.update_model_version(name, str(version), description=text)
 
 
 def _write(path: str | Path | None, decision: dict) -> None:
@@ -187,7 +241,9 @@ def promote(client: MlflowClient, name: str, gates, version=None, candidate_alia
     with lock:
         candidate = _get_version(client, name, version)
         champion = _alias_version(client, name, champion_alias)
-        checks = evaluate(candidate, champion, gates)
+        metrics = version_metrics(client, candidate)
+        champion_metrics = version_metrics(client, champion) if champion is not None else {}
+        checks = evaluate(candidate, champion, gates, metrics, champion_metrics)
         passed = all(c["passed"] for c in checks)
         reasons = [c["reason"] for c in checks if not c["passed"]] or ["all gates passed"]
         stamp = _now()
@@ -197,7 +253,8 @@ def promote(client: MlflowClient, name: str, gates, version=None, candidate_alia
                     "decision": ("would promote" if passed else "refused") if dry_run else
                                 ("promoted" if passed else "refused"),
                     "promoted": promoted, "reasons": reasons, "checks": checks, "champion_alias": champion_alias,
-                    "candidate": _version_summary(candidate), "champion": _version_summary(champion),
+                    "candidate": _version_summary(candidate, metrics),
+                    "champion": _version_summary(champion, champion_metrics),
                     "champion_before": before, "champion_after": int(candidate.version) if promoted else before,
                     "gates": gates.model_dump(), "time": stamp}
         rejudged = not passed and champion is not None and champion.version == candidate.version
@@ -207,15 +264,14 @@ def promote(client: MlflowClient, name: str, gates, version=None, candidate_alia
             v = candidate.version
             if rejudged:
                 client.set_model_version_tag(name, v, PREFIX + "rejudged", f"{stamp}: refused: {'; '.join(reasons)}")
-            else:
-                for key, value in {"decision": decision["decision"], "reasons": "; ".join(reasons),
-                                   "checks": json.dumps(checks, sort_keys=True), "time": stamp,
+            else:  # a few tags to read at a glance and to filter by; the whole decision is the description
+                for key, value in {"decision": decision["decision"], "reasons": "; ".join(reasons), "time": stamp,
                                    "champion_before": str(before) if before is not None else "none"}.items():
                     client.set_model_version_tag(name, v, PREFIX + key, value)
             if promoted:
                 client.set_model_version_tag(name, v, PREFIX + "previous_champion",
                                              str(before) if before is not None else "none")
-            _record(client, name, v, decision, stamp)
+            _record(client, name, v, decision)
             if promoted:
                 client.set_registered_model_alias(name, champion_alias, v)  # last: the one visible change
         _write(decision_path, decision)
@@ -238,14 +294,16 @@ def rollback(client: MlflowClient, name: str, champion_alias: str = "champion",
         decision = {"action": "rollback", "model": name, "version": int(restored.version), "dry_run": False,
                     "decision": "rolled back", "promoted": False,
                     "reasons": [f"rollback: v{current.version} -> v{restored.version}"], "checks": [],
-                    "champion_alias": champion_alias, "candidate": _version_summary(restored),
-                    "champion": _version_summary(current), "champion_before": int(current.version),
+                    "champion_alias": champion_alias,
+                    "candidate": _version_summary(restored, version_metrics(client, restored)),
+                    "champion": _version_summary(current, version_metrics(client, current)),
+                    "champion_before": int(current.version),
                     "champion_after": int(restored.version), "time": stamp}
         client.set_model_version_tag(name, current.version, PREFIX + "decision", "rolled back")
         client.set_model_version_tag(name, current.version, PREFIX + "rolled_back", stamp)
         client.set_model_version_tag(name, restored.version, PREFIX + "restored", stamp)
-        _record(client, name, current.version, decision, stamp)
-        _record(client, name, restored.version, decision, stamp)
+        _record(client, name, current.version, decision)
+        _record(client, name, restored.version, decision)
         client.set_registered_model_alias(name, champion_alias, restored.version)
         _write(decision_path, decision)
     return decision

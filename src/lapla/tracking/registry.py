@@ -158,18 +158,32 @@ def pip_requirements() -> list[str]:
     return out
 
 
-def _float_tag(value: float) -> str:
-    return repr(float(value))
+HEADLINE = (("closed_loop/success_rate", "closed-loop SR", "%"), ("closed_loop/fault_collision_rate", "FC", "%"),
+            ("closed_loop/offroad_rate", "OR", "%"), ("closed_loop/route_completion", "RC", "%"),
+            ("open_loop/uniad/l2_3s", "open-loop UniAD L2@3s", "m"))
+
+
+def version_intro(variant: str, digest: str, tags: dict, metrics: dict) -> str:
+    """The first paragraph of a version's description: what it is and its headline numbers (the
+    promote stage adds its decisions below)."""
+    numbers = ", ".join(f"{label} {metrics[k]:.2f} {unit}" for k, label, unit in HEADLINE if k in metrics)
+    commit = tags.get("mlflow.source.git.commit", "")[:12] or "unknown"
+    missing = [k for k in ("eval_open", "eval_closed") if tags.get(f"lapla.{k}") == "missing"]
+    return (f"LaPla planner `{variant}`, artifact `{digest[:12]}`, commit `{commit}`: {numbers or 'no evaluation'}"
+            + (f" (missing: {', '.join(missing)})" if missing else "") + ". Every evaluation metric is in the "
+            "logged model's metrics.")
 
 
 def register_planner(planner_dir: str | Path, eval_open: str | Path, eval_closed: str | Path, name: str = "lapla-planner",
                      alias: str = "candidate", lineage: dict[str, str] | None = None, dvc_md5: str | None = None) -> dict:
     """Register the planner at ``planner_dir`` as a version of ``name`` (a pyfunc model whose
     artifact is the planner directory), point ``alias`` at it and return its record. Call inside
-    the register stage's active run. The version's tags hold what the promotion gate reads: both
-    evaluations' metrics (stable names, ``open_loop/uniad/l2_3s``, ``closed_loop/success_rate``)
-    and the artifact digests they scored, the planner's ``lapla.artifact_digest``, DVC md5 and
-    prior sha256, and the lineage tags. An evaluation file that does not exist is recorded as
+    the register stage's active run. Both evaluations' metrics (stable names,
+    ``open_loop/uniad/l2_3s``, ``closed_loop/success_rate``) are the logged model's metrics (the
+    registry page shows them with the version, and the promotion gate reads them there); the
+    version's tags identify it and what the gate checks: the planner's ``lapla.artifact_digest``,
+    variant, DVC md5, prior sha256, the artifact digests the evaluations scored, the commit and
+    the runs; the md5 of every dep of the register stage (``dvc.deps.*``) are the logged model's tags. An evaluation file that does not exist is recorded as
     missing (``lapla.eval_<kind> = missing``; the gate refuses such a version); a registration with
     the same artifact and evaluations as an existing version reuses it."""
     import hashlib
@@ -194,7 +208,7 @@ def register_planner(planner_dir: str | Path, eval_open: str | Path, eval_closed
         if ev["run_id"]:
             tags[f"lapla.{kind}.run_id"] = ev["run_id"]
         metrics.update(ev["metrics"])
-    tags.update({k: _float_tag(v) for k, v in metrics.items()})
+    model_tags = {k: tags.pop(k) for k in list(tags) if k.startswith("dvc.deps.")}  # the model's data lineage
     key_src = json.dumps({"digest": digest, "evals": {k: v and {"d": v["planner_digest"], "m": v["metrics"]}
                                                        for k, v in evals.items()}}, sort_keys=True)
     tags["lapla.registration_key"] = hashlib.sha256(key_src.encode()).hexdigest()
@@ -212,9 +226,12 @@ def register_planner(planner_dir: str | Path, eval_open: str | Path, eval_closed
             name="planner", python_model=str(PLANNER_MODEL_FILE), artifacts={"planner": str(planner_dir)},
             signature=planner_signature(), input_example=input_example(planner_dir),
             pip_requirements=pip_requirements(), metadata={"lapla_artifact_digest": digest, "variant": variant})
-        if metrics:
-            mlflow.log_metrics(metrics, model_id=info.model_id)  # shown with the logged model / version
+        if metrics:  # the version's metrics: MLflow shows a logged model's metrics on its registry page
+            mlflow.log_metrics(metrics, model_id=info.model_id)
+        if model_tags:
+            client.set_logged_model_tags(info.model_id, model_tags)
         version = mlflow.register_model(info.model_uri, name, tags={**tags, "lapla.register_run_id": run.info.run_id})
+        client.update_model_version(name, version.version, description=version_intro(variant, digest, tags, metrics))
         reused = False
     client.set_registered_model_alias(name, alias, version.version)
     return {"registered_model": name, "version": int(version.version), "alias": alias, "reused": reused,
