@@ -60,13 +60,10 @@ stages:
           persist: true
           cache: false
 
-  quantizers:
-    matrix:
-      method: [kdisk, vq, resvq, resvq_hist]
-      size: [0, 1, 2]
-    cmd: python pipeline/quantizer.py ${item.method} ${item.size}
+  quantizers:                      # the paper's quantization table: 12 quantizers in one stage (quantizers.workers processes)
+    cmd: python pipeline/quantizers.py
     deps:
-      - pipeline/quantizer.py
+      - pipeline/quantizers.py
       - src/lapla/prior/rvq_vae.py
       - src/lapla/prior/features.py
       - src/lapla/prior/data.py
@@ -85,11 +82,7 @@ stages:
       - prior
       - quantizers
     outs:
-      - reports/quantizers/${item.method}-${item.size}/result.json:
-          persist: true
-          cache: false
-    metrics:
-      - reports/quantizers/${item.method}-${item.size}/mlflow_run.json:
+      - reports/quantizers:        # <method>-<size>/result.json for the 12, and mlflow_run.json
           persist: true
           cache: false
 

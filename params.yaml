@@ -83,6 +83,7 @@ quantizers:                        # the paper's quantization table, regenerated
   residual_sizes: [[16, 16, 32, 32], [32, 32, 64, 64], [64, 64, 128, 128]]
   kdisk_samples: 8000
   spiral_steps: 40
+  workers: 2                       # processes over the 12 fits (the results do not depend on it)
 
 freeze:
   output: models/prior_frozen

@@ -24,7 +24,7 @@ pytestmark = pytest.mark.slow
 BAD = {
     "extract": ("extract.metadrive.train_maps", "many"),
     "prior": ("prior.train.steps", "two hundred"),
-    "quantizers@resvq-0": ("quantizers.steps", "x"),
+    "quantizers": ("quantizers.steps", "x"),
     "freeze": ("freeze.alias", ""),
     "finetune": ("vla.train.steps", "two hundred"),
     "finetune_ar_tokens": ("vla.train.steps", "two hundred"),

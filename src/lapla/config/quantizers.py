@@ -21,3 +21,4 @@ class Params(Section):
         [[16, 16, 32, 32], [32, 32, 64, 64], [64, 64, 128, 128]], min_length=3, max_length=3)
     kdisk_samples: int = Field(8000, ge=100, le=10_000_000)
     spiral_steps: int = Field(40, ge=12, le=1000)
+    workers: int = Field(2, ge=1, le=64)  # processes over the 12 fits (a fit's result does not depend on it)

@@ -147,7 +147,7 @@ class StageLineage:
 
 
 def stage_lineage(addressing: str, root: str | Path | None = None) -> StageLineage | None:
-    """The lineage of stage ``addressing`` (``extract``, ``quantizers@kdisk-0``) of the DVC project
+    """The lineage of stage ``addressing`` (``extract``, ``eval_closed@lapla-0``) of the DVC project
     at ``root`` (default: the current directory), or None outside a DVC project or when the
     project has no such single stage."""
     root = Path(root or os.getcwd()).resolve()
