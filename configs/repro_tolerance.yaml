@@ -12,6 +12,7 @@ ignore:
   - "*_s"
   - "*/wall_s*"
   - "*fps*"
+  - "*per_second*"
   - "*_ms"
   - "*overhead_share*"
   - "*:run_id"
@@ -24,4 +25,7 @@ ignore:
   - "reports/freeze/*:version"
   - "reports/register/*:*run_id"
   - "*_at"                            # timestamps
-rules: []
+  - "*:time"
+rules:
+  # Lightning's last.ckpt holds the loops' run state: its size moves by tens of bytes run to run
+  - {match: "*:checkpoint_mb", rel: 0.001}

@@ -3,6 +3,7 @@ uninterrupted run, a changed config starts fresh, and the exported Planner plans
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -153,6 +154,26 @@ def test_planner_export_load_and_plan(setup, trained):
     assert any(np.allclose(out["plan"], c) for c in out["candidates"])  # medoid: a real candidate
     with pytest.raises(ValueError, match="images"):
         planner.plan({**obs, "images": obs["images"][:1]})
+
+
+def test_two_fits_from_scratch_write_the_same_backbone_and_weights(setup):
+    """The same params and data give byte-identical planner files (the backbone, with its image
+    tokenizer pretrained, and the trained weights): no timing or run state is stored in them, so the
+    artifact digest is reproducible (config.json differs here only by the two runs' paths)."""
+    from lapla.vla.planner import export_planner
+
+    tmp, layout, _, _ = setup
+    dirs = []
+    for name in ("same-1", "same-2"):
+        result, params, _ = _fit(setup, name, backbone={"vq_pretrain_steps": 2})
+        export_planner(result, params, layout, params.output, {"val/l2_3s": 1.0, "stage_seconds": 1.0 + len(dirs)})
+        dirs.append(Path(params.output))
+    files = sorted(p.relative_to(dirs[0]) for p in dirs[0].rglob("*") if p.is_file() and p.name != "config.json"
+                   or p.parent.name == "backbone")
+    assert "backbone/lapla_backbone.json" in {str(f) for f in files} and "trained.safetensors" in {str(f) for f in files}
+    for f in files:
+        assert (dirs[0] / f).read_bytes() == (dirs[1] / f).read_bytes(), f
+    assert "seconds" not in json.loads((dirs[0] / "backbone" / "lapla_backbone.json").read_text())["vq_pretrain"]
 
 
 def test_planner_tokenises_each_view_once(setup, trained):

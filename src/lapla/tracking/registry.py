@@ -179,8 +179,9 @@ def register_planner(planner_dir: str | Path, eval_open: str | Path, eval_closed
     """Register the planner at ``planner_dir`` as a version of ``name`` (a pyfunc model whose
     artifact is the planner directory), point ``alias`` at it and return its record. Call inside
     the register stage's active run. Both evaluations' metrics (stable names,
-    ``open_loop/uniad/l2_3s``, ``closed_loop/success_rate``) are the logged model's metrics (the
-    registry page shows them with the version, and the promotion gate reads them there); the
+    ``open_loop/uniad/l2_3s``, ``closed_loop/success_rate``) are the logged model's metrics (MLflow
+    shows them on the logged model's page, which the version's page links as its source model; the
+    promotion gate reads them there); the
     version's tags identify it and what the gate checks: the planner's ``lapla.artifact_digest``,
     variant, DVC md5, prior sha256, the artifact digests the evaluations scored, the commit and
     the runs; the md5 of every dep of the register stage (``dvc.deps.*``) are the logged model's tags. An evaluation file that does not exist is recorded as
@@ -226,7 +227,7 @@ def register_planner(planner_dir: str | Path, eval_open: str | Path, eval_closed
             name="planner", python_model=str(PLANNER_MODEL_FILE), artifacts={"planner": str(planner_dir)},
             signature=planner_signature(), input_example=input_example(planner_dir),
             pip_requirements=pip_requirements(), metadata={"lapla_artifact_digest": digest, "variant": variant})
-        if metrics:  # the version's metrics: MLflow shows a logged model's metrics on its registry page
+        if metrics:  # the version's metrics: shown on the logged model's page, the version's source model
             mlflow.log_metrics(metrics, model_id=info.model_id)
         if model_tags:
             client.set_logged_model_tags(info.model_id, model_tags)

@@ -331,7 +331,8 @@ def prepare_backbone(params, data_root: str, history_steps: int, future_steps: i
         n = max(1, len(rows) // 128)
         pixels = torch.cat([frame_images(r["images"], params.backbone.image_size) for r in rows[::n]])
         model, tok = build_tiny(params.backbone, texts, pixels, log=log)
-        spec["vq_pretrain"] = getattr(model, "lapla_vq_stats", None)
+        stats = getattr(model, "lapla_vq_stats", None)  # what the tokenizer learned, not how long it took:
+        spec["vq_pretrain"] = stats and {k: v for k, v in stats.items() if k != "seconds"}  # the same run, the same bytes
         with atomic_directory(directory) as tmp:
             save_backbone(model, tok, tmp, spec)
     model, tok = load_backbone(directory)
