@@ -181,11 +181,12 @@ def register_planner(planner_dir: str | Path, eval_open: str | Path, eval_closed
     the register stage's active run. Both evaluations' metrics (stable names,
     ``open_loop/uniad/l2_3s``, ``closed_loop/success_rate``) are the logged model's metrics (MLflow
     shows them on the logged model's page, which the version's page links as its source model; the
-    promotion gate reads them there); the
-    version's tags identify it and what the gate checks: the planner's ``lapla.artifact_digest``,
-    variant, DVC md5, prior sha256, the artifact digests the evaluations scored, the commit and
-    the runs; the md5 of every dep of the register stage (``dvc.deps.*``) are the logged model's tags. An evaluation file that does not exist is recorded as
-    missing (``lapla.eval_<kind> = missing``; the gate refuses such a version); a registration with
+    promotion gate reads them there). The version's tags identify it and what the gate checks: the
+    planner's ``lapla.artifact_digest``, variant, DVC md5, prior sha256, the artifact digests the
+    evaluations scored, the commit and the runs; the md5 of every dep of the register stage
+    (``dvc.deps.*``) are the logged model's tags. An evaluation file that does not exist is
+    recorded as missing (``lapla.eval_<kind> = missing``; the gate refuses such a version); a
+    registration with
     the same artifact and evaluations as an existing version reuses it."""
     import hashlib
 
