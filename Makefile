@@ -6,20 +6,32 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | sha256sum | cut -c1-12)
 # Debian packages the Python wheels need at run time (OpenCV's GL and GLib libraries).
 DEBIAN_PACKAGES := libgl1 libglib2.0-0
+# Debian packages only the tests need: the browser test of `make ui` (tests/test_ui_browser.py) drives
+# Chromium through Debian's chromedriver. `make repro` does not install them.
+TEST_DEBIAN_PACKAGES := chromium chromium-driver
+UI_PORT ?= 5000
 export OMP_NUM_THREADS ?= 1
 export MLFLOW_DISABLE_TELEMETRY := true
 
-.PHONY: install system-deps repro test ui exp lock clean-venv bench check-repro
+.PHONY: install system-deps test-system-deps repro test ui exp lock clean-venv bench check-repro
 
 install: system-deps $(STAMP)
 
+# $(call apt_install,PACKAGES): apt-get install those of PACKAGES that are missing (sudo unless root).
+define apt_install
+@missing=""; for p in $(1); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+if [ -n "$$missing" ]; then \
+  echo "installing Debian packages:$$missing"; \
+  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+fi
+endef
+
 system-deps:
-	@missing=""; for p in $(DEBIAN_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
-	if [ -n "$$missing" ]; then \
-	  echo "installing Debian packages:$$missing"; \
-	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
-	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
-	fi
+	$(call apt_install,$(DEBIAN_PACKAGES))
+
+test-system-deps:
+	$(call apt_install,$(TEST_DEBIAN_PACKAGES))
 
 $(STAMP): requirements.lock pyproject.toml
 	scripts/install.sh $(VENV) $(PYTHON)  # uv with pip's index settings; pip where uv fails
@@ -30,7 +42,7 @@ repro: install
 	$(VENV)/bin/lapla params check  # every section, before DVC touches an output
 	PATH=$(abspath $(VENV))/bin:$$PATH dvc repro
 
-test: install
+test: install test-system-deps
 	PATH=$(abspath $(VENV))/bin:$$PATH $(PY) -m pytest -q -n 2 --dist loadfile  # two workers, a test file each
 
 # Run the pipeline as a DVC experiment with a scale-up profile's overrides (validated first).
@@ -49,8 +61,10 @@ check-repro: install
 bench: install
 	PATH=$(abspath $(VENV))/bin:$$PATH $(PY) benchmarks/run.py --readme $(BENCH_ARGS)
 
+# The MLflow UI on the local store (sqlite:///<repo>/mlflow.db), on http://127.0.0.1:$(UI_PORT): prints the URL of
+# the lapla experiment's runs table with the headline columns once the server answers; Ctrl-C stops it.
 ui: install
-	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///$(abspath mlflow.db) --host 127.0.0.1 --port 5000
+	$(PY) scripts/ui.py --port $(UI_PORT)
 
 # Re-resolve the pinned set from pyproject's direct dependencies (then review the diff).
 lock:
