@@ -40,9 +40,10 @@ RUNNING = re.compile(r"Running stage '([^']+)'")
 
 
 def _env(repo: Path) -> dict:
-    """The environment ``make repro`` gives DVC: the venv's bin first on PATH."""
+    """The environment ``make repro`` gives DVC: the venv's bin first on PATH, one OpenMP thread."""
     venv_bin = str(Path(sys.executable).parent)
-    return {**os.environ, "PATH": f"{venv_bin}{os.pathsep}{os.environ.get('PATH', '')}",
+    return {**os.environ, "PATH": f"{venv_bin}{os.pathsep}{os.environ.get('PATH', '')}",  # and the Makefile's exports:
+            "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),  # eval_open's numbers depend on torch's threads
             "MLFLOW_DISABLE_TELEMETRY": "true", "PYTHONUNBUFFERED": "1"}
 
 
