@@ -134,6 +134,7 @@ eval_open:                         # open-loop L2 / collision, ST-P3 and UniAD c
   plot_frames: 6
   output: reports/eval_open
   baselines_output: models/baselines  # both baselines as planner artifacts, for the closed-loop rows
+  threads: 1                       # torch threads, fixed (the planner's rows move by ~1e-8 with the thread count)
 
 eval_closed:                       # closed loop: MetaDrive + rig, the planner through `lapla serve` (see README)
   scenarios: configs/scenarios/closed_loop_v1.yaml  # the 60 versioned scenarios

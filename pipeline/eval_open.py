@@ -20,8 +20,11 @@ def main() -> int:
     base, extract, params = sections_or_exit("eval_open", "base", "extract", "eval_open")
 
     import mlflow
+    import torch
 
     from lapla.eval import open_loop, run_open
+
+    torch.set_num_threads(params.threads)  # the numbers must not depend on the machine's core count
     from lapla.io import atomic_file
     from lapla.tracking import stage_run
 

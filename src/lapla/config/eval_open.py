@@ -25,3 +25,4 @@ class Params(Section):
     # both baselines exported as planner artifacts (<dir>/constant_velocity, <dir>/ego_mlp: the MLP
     # scored here) for the closed-loop rows (lapla.eval.baseline_planner); null exports none
     baselines_output: str | None = "models/baselines"
+    threads: int = Field(1, ge=1, le=256)  # torch threads, fixed: the planner's rows move by ~1e-8 with the count
