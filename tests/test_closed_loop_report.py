@@ -162,3 +162,16 @@ def test_merge_fails_on_duplicates_versions_and_stale_planners(setup, tmp_path):
     (Path(params.planners["lapla"]) / "trained.safetensors").write_bytes(b"retrained")
     with pytest.raises(report.MergeError, match="rerun its shards"):
         report.build(params, root)
+
+
+def test_merge_refuses_shard_folders_of_no_current_shard(setup):
+    """Lowering eval_closed.shards (or dropping a row) leaves folders no stage writes any more: the
+    merge names them instead of hashing them into its inputs silently."""
+    params, root, digests = setup
+    write_shard(root, "lapla", 2, ["s1"], digests["lapla"])  # from a run with 3 shards
+    (root / "shards" / "old_row-0").mkdir()
+    with pytest.raises(report.MergeError) as e:
+        report.build(params, root)
+    assert "shard folders of no current row or shard (eval_closed.shards = 2" in str(e.value)
+    assert "lapla-2, old_row-0; remove them" in str(e.value)
+

@@ -87,6 +87,13 @@ def collect(params, root: str | Path) -> dict:
         order = {i: n for n, i in enumerate(expected)}
         out[row] = {"rows": sorted(rows, key=lambda r: order.get(r["scenario"], 1e9)), "timings": timings,
                     "digest": next(iter(digests)) if len(digests) == 1 else None}
+    shards_root = Path(root) / "shards"
+    known = {shard_dir(root, row, shard).name for row in params.rows() for shard in range(params.shards)}
+    stale = sorted(d.name for d in shards_root.iterdir() if d.is_dir() and d.name not in known) \
+        if shards_root.is_dir() else []
+    if stale:  # e.g. eval_closed.shards lowered: those folders are no stage's output any more
+        problems.append(f"{shards_root} holds shard folders of no current row or shard (eval_closed.shards = "
+                        f"{params.shards}, rows {params.rows()}): {', '.join(stale)}; remove them")
     if problems:
         raise MergeError("the closed-loop shards are incomplete:\n  " + "\n  ".join(problems))
     return {"scenario_set": sset, "rows": out}
