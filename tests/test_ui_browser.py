@@ -35,7 +35,7 @@ from lapla.vla.planner import artifact_digest  # noqa: E402
 pytestmark = pytest.mark.slow  # a real MLflow server and browser
 
 CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
-WAIT = 60  # seconds: the machine is slow, the UI loads its bundle and then queries the server
+WAIT = 120  # seconds: the machine is slow (under the full suite's two workers it is busy), the UI loads its bundle and then queries the server
 EXPERIMENTS = {"exp-seed1": {"seed": 1, "sr": 60.0, "fault": 5.0, "l2": 1.5},
                "exp-seed2": {"seed": 2, "sr": 70.0, "fault": 4.0, "l2": 1.4}}
 
@@ -215,6 +215,8 @@ def test_printed_url_opens_the_runs_table_with_the_headline_columns(ui_page, ser
     assert server["url"] == ui.runs_url(server["base"], "1")
     ui_page.get(server["url"])
     wait_for(ui_page, '[data-testid="saved-views-trigger"]', ui.VIEW_NAME)  # the saved view is the one shown
+    for name in EXPERIMENTS:  # the runs have loaded (the view's columns render with them)
+        wait_for(ui_page, ".ag-pinned-left-cols-container .ag-row", name)
     for name in ["Version", *ui.HEADLINE_METRICS]:  # the headline columns (the params are further right)
         wait_for(ui_page, header(name))
     for name, exp in EXPERIMENTS.items():  # each pipeline execution is a row: its commit and its numbers
