@@ -7,6 +7,10 @@ stages:
       - pipeline/extract.py
       - src/lapla/data
       - src/lapla/io.py
+      - src/lapla/tracking/__init__.py
+      - src/lapla/tracking/lineage.py
+      - src/lapla/tracking/logger.py
+      - src/lapla/tracking/pipeline.py
       - src/lapla/config/__init__.py
       - src/lapla/config/extract.py
     params:
@@ -37,8 +41,18 @@ stages:
       - src/lapla/prior/module.py
       - src/lapla/prior/train.py
       - src/lapla/prior/frozen.py
+      - src/lapla/prior/kdisk.py
       - src/lapla/data/bev.py
+      - src/lapla/data/route.py
+      - src/lapla/data/schema.py
+      - src/lapla/data/shards.py
+      - src/lapla/io.py
+      - src/lapla/tracking/__init__.py
+      - src/lapla/tracking/lineage.py
+      - src/lapla/tracking/logger.py
+      - src/lapla/tracking/pipeline.py
       - src/lapla/config/__init__.py
+      - src/lapla/config/extract.py
       - src/lapla/config/prior.py
       - data/extract/trajectories
     params:
@@ -71,8 +85,16 @@ stages:
       - src/lapla/prior/train.py
       - src/lapla/prior/kdisk.py
       - src/lapla/data/bev.py
+      - src/lapla/data/route.py
+      - src/lapla/data/schema.py
       - src/lapla/data/sources/bicycle.py
+      - src/lapla/io.py
+      - src/lapla/tracking/__init__.py
+      - src/lapla/tracking/lineage.py
+      - src/lapla/tracking/logger.py
+      - src/lapla/tracking/pipeline.py
       - src/lapla/config/__init__.py
+      - src/lapla/config/extract.py
       - src/lapla/config/prior.py
       - src/lapla/config/quantizers.py
       - data/extract/trajectories
@@ -91,6 +113,12 @@ stages:
     deps:
       - pipeline/quantization_report.py
       - src/lapla/prior/report.py
+      - src/lapla/io.py
+      - src/lapla/tracking/__init__.py
+      - src/lapla/tracking/lineage.py
+      - src/lapla/tracking/logger.py
+      - src/lapla/tracking/pipeline.py
+      - src/lapla/config/__init__.py
       - reports/quantizers
     outs:
       - reports/prior/quantization.md:
@@ -114,7 +142,18 @@ stages:
       - pipeline/freeze.py
       - src/lapla/prior/frozen.py
       - src/lapla/prior/rvq_vae.py
+      - src/lapla/data/route.py
+      - src/lapla/data/schema.py
+      - src/lapla/data/shards.py
+      - src/lapla/io.py
+      - src/lapla/tracking/__init__.py
+      - src/lapla/tracking/lineage.py
+      - src/lapla/tracking/logger.py
+      - src/lapla/tracking/pipeline.py
       - src/lapla/tracking/registry.py
+      - src/lapla/config/__init__.py
+      - src/lapla/config/freeze.py
+      - src/lapla/config/prior.py
       - models/prior
     params:
       - prior.output
@@ -140,8 +179,21 @@ stages:
       - src/lapla/prior/frozen.py
       - src/lapla/prior/rvq_vae.py
       - src/lapla/prior/kdisk.py
+      - src/lapla/prior/data.py
+      - src/lapla/prior/features.py
+      - src/lapla/data/bev.py
+      - src/lapla/data/images.py
+      - src/lapla/data/route.py
+      - src/lapla/data/schema.py
       - src/lapla/data/shards.py
+      - src/lapla/io.py
+      - src/lapla/tracking/__init__.py
+      - src/lapla/tracking/lineage.py
+      - src/lapla/tracking/logger.py
+      - src/lapla/tracking/pipeline.py
       - src/lapla/config/__init__.py
+      - src/lapla/config/extract.py
+      - src/lapla/config/freeze.py
       - src/lapla/config/vla.py
       - data/extract
       - models/prior_frozen
@@ -173,8 +225,21 @@ stages:
       - src/lapla/prior/frozen.py
       - src/lapla/prior/rvq_vae.py
       - src/lapla/prior/kdisk.py
+      - src/lapla/prior/data.py
+      - src/lapla/prior/features.py
+      - src/lapla/data/bev.py
+      - src/lapla/data/images.py
+      - src/lapla/data/route.py
+      - src/lapla/data/schema.py
       - src/lapla/data/shards.py
+      - src/lapla/io.py
+      - src/lapla/tracking/__init__.py
+      - src/lapla/tracking/lineage.py
+      - src/lapla/tracking/logger.py
+      - src/lapla/tracking/pipeline.py
       - src/lapla/config/__init__.py
+      - src/lapla/config/extract.py
+      - src/lapla/config/freeze.py
       - src/lapla/config/vla.py
       - data/extract
       - models/prior_frozen
@@ -203,7 +268,22 @@ stages:
       - src/lapla/eval
       - src/lapla/config/__init__.py
       - src/lapla/config/eval_open.py
+      - src/lapla/config/extract.py
+      - src/lapla/config/vla.py
       - src/lapla/vla
+      - src/lapla/prior/frozen.py
+      - src/lapla/prior/rvq_vae.py
+      - src/lapla/prior/kdisk.py
+      - src/lapla/data/bev.py
+      - src/lapla/data/images.py
+      - src/lapla/data/route.py
+      - src/lapla/data/schema.py
+      - src/lapla/data/shards.py
+      - src/lapla/io.py
+      - src/lapla/tracking/__init__.py
+      - src/lapla/tracking/lineage.py
+      - src/lapla/tracking/logger.py
+      - src/lapla/tracking/pipeline.py
       - data/extract
       - models/planner
     params:
@@ -240,8 +320,18 @@ stages:
       - src/lapla/vla
       - src/lapla/eval/baseline_planner.py
       - src/lapla/eval/baselines.py
+      - src/lapla/data/bev.py
       - src/lapla/data/camera_rig.py
+      - src/lapla/data/images.py
+      - src/lapla/data/route.py
+      - src/lapla/data/schema.py
       - src/lapla/data/sources/metadrive.py
+      - src/lapla/data/vqa.py
+      - src/lapla/io.py
+      - src/lapla/tracking/__init__.py
+      - src/lapla/tracking/lineage.py
+      - src/lapla/tracking/logger.py
+      - src/lapla/tracking/pipeline.py
       - src/lapla/config/__init__.py
       - src/lapla/config/eval_closed.py
       - ${eval_closed.scenarios}
@@ -263,7 +353,22 @@ stages:
     deps:
       - pipeline/eval_closed_report.py
       - src/lapla/closed_loop
+      - src/lapla/serve
+      - src/lapla/vla/heads.py
+      - src/lapla/vla/planner.py
       - src/lapla/eval/baseline_planner.py
+      - src/lapla/data/bev.py
+      - src/lapla/data/camera_rig.py
+      - src/lapla/data/images.py
+      - src/lapla/data/route.py
+      - src/lapla/data/schema.py
+      - src/lapla/data/sources/metadrive.py
+      - src/lapla/data/vqa.py
+      - src/lapla/io.py
+      - src/lapla/tracking/__init__.py
+      - src/lapla/tracking/lineage.py
+      - src/lapla/tracking/logger.py
+      - src/lapla/tracking/pipeline.py
       - src/lapla/config/__init__.py
       - src/lapla/config/eval_closed.py
       - ${eval_closed.scenarios}
@@ -291,6 +396,12 @@ stages:
     deps:
       - pipeline/register.py
       - src/lapla/tracking
+      - src/lapla/vla/planner.py
+      - src/lapla/eval/open_loop.py
+      - src/lapla/data/images.py
+      - src/lapla/data/route.py
+      - src/lapla/data/schema.py
+      - src/lapla/io.py
       - src/lapla/config/__init__.py
       - src/lapla/config/register.py
       - models/planner
@@ -310,6 +421,11 @@ stages:
     cmd: python pipeline/promote.py
     deps:
       - pipeline/promote.py
+      - src/lapla/io.py
+      - src/lapla/tracking/__init__.py
+      - src/lapla/tracking/lineage.py
+      - src/lapla/tracking/logger.py
+      - src/lapla/tracking/pipeline.py
       - src/lapla/tracking/promote.py
       - src/lapla/config/__init__.py
       - src/lapla/config/promote.py
