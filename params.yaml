@@ -40,6 +40,7 @@ extract:
     noise_steer: 0.3                 # largest offset of the normalised steering
     noise_rate_hz: 0.1               # bursts per second; frames whose future holds one are dropped
     noise_burst_s: [0.5, 1.5]
+    route_anchor: ego                # where the frames' route starts: ego (the ego) | lane (its lane's centre, as a map route)
     workers: 2                       # processes over the maps (the output depends on this number)
   nuscenes:
     dataroot: null                 # a local nuScenes root; set with source: nuscenes

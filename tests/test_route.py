@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -87,6 +89,37 @@ def test_harness_waypoints_pass_through_the_ego():
     np.testing.assert_allclose(wp[:, 1], 0.0, atol=1e-6)  # shifted into the ego's lane
 
 
+def test_lane_anchored_waypoints_start_at_the_lane_centre():
+    """route_anchor: lane: an ego 0.4 m left of its lane's centre sees the route 0.4 m to its right,
+    however far it is from the route's own lane (3.5 m here)."""
+    route = Route(np.c_[np.arange(0.0, 300.0, 1.0), np.zeros(300)])
+    s, _ = route.project((50.0, -3.1), None)
+    wp = route_waypoints(route, s, (50.0, -3.1, 0.0), anchor=(50.0, -3.5))
+    np.testing.assert_allclose(wp[:, 0], HARNESS_AHEAD_M, atol=1e-6)
+    np.testing.assert_allclose(wp[:, 1], -0.4, atol=1e-6)
+    yawed = route_waypoints(route, s, (50.0, -3.1, 0.1), anchor=(50.0, -3.5))  # the anchor in the rig frame
+    assert yawed[0, 1] < -0.39
+
+
+def test_lane_centre_of_a_metadrive_vehicle():
+    """lane_centre: the point of the vehicle's lane centre abreast of it; None off the lane."""
+    from types import SimpleNamespace
+
+    from lapla.data.route import lane_centre
+
+    class Lane:  # a straight lane along x, centre y = 0, 3.5 m wide; lateral positive to the right
+        width = 3.5
+
+        def local_coordinates(self, p):
+            return float(p[0]), -float(p[1])
+
+        def position(self, longitudinal, lateral):
+            return np.array([longitudinal, -lateral])
+
+    assert lane_centre(SimpleNamespace(lane=Lane(), position=(12.0, 0.6))) == (12.0, 0.0)
+    assert lane_centre(SimpleNamespace(lane=Lane(), position=(12.0, 5.0))) is None
+
+
 def test_extract_labels_equal_what_the_server_derives():
     """The embedded simulator's labels and `lapla serve` see the same waypoints through the same
     functions: the command and route points a session derives equal the frame's."""
@@ -106,10 +139,11 @@ def test_extract_labels_equal_what_the_server_derives():
     world = arc(20.0, 200.0, left=False)
     route = Route(world)
     session = DriveSession("route", P())
-    for i, (x, y, yaw) in enumerate([(0.0, 0.0, 0.0), (8.0, 0.3, 0.05), (20.0, -4.0, -0.6), (30.0, -14.0, -1.2)]):
+    poses = [(0.0, 0.0, 0.0), (8.0, 0.3, 0.05), (20.0, -4.0, -0.6), (30.0, -14.0, -1.2)]
+    for i, ((x, y, yaw), anchor) in enumerate(itertools.product(poses, [None, (1.0, -0.5)])):
         s, _ = route.project((x, y), None)
-        command, points, valid = route_at(route, s, (x, y, yaw))
-        session.set_route(route_waypoints(route, s, (x, y, yaw)), 1_000_000 * i)
+        command, points, valid = route_at(route, s, (x, y, yaw), anchor)
+        session.set_route(route_waypoints(route, s, (x, y, yaw), anchor=anchor), 1_000_000 * i)
         assert valid and session.route_valid
         assert COMMANDS[command] == session.command
         np.testing.assert_array_equal(points, session.route_points)

@@ -88,6 +88,18 @@ def test_read_layout_of_a_trajectory_file_is_a_clear_error(tmp_path):
         read_layout(path)
 
 
+def test_layout_route_anchor_round_trips_and_leaves_ego_datasets_unchanged(frame_factory):
+    """route_anchor: "lane" is written and read back; the default "ego" is not written, so a
+    dataset made before the field existed has the same bytes and reads back as "ego"."""
+    layout = frame_factory.layout
+    assert "route_anchor" not in json.loads(layout.to_json())
+    assert Layout.from_json(layout.to_json()).route_anchor == "ego"
+    lane = dataclasses.replace(layout, route_anchor="lane")
+    assert Layout.from_json(lane.to_json()).route_anchor == "lane"
+    with pytest.raises(ValueError, match="route_anchor 'road'"):
+        dataclasses.replace(layout, route_anchor="road")
+
+
 def test_layout_rejects_other_schema_version(frame_factory):
     d = json.loads(frame_factory.layout.to_json())
     assert Layout.from_json(json.dumps(d)) == frame_factory.layout

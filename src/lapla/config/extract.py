@@ -49,6 +49,10 @@ class MetaDriveParams(Section):
     noise_steer: float = Field(0.3, ge=0, le=1)  # the largest offset, of the normalised steering [-1, 1]
     noise_rate_hz: float = Field(0.1, ge=0, le=10)  # bursts started per second (outside a burst)
     noise_burst_s: tuple[float, float] = (0.5, 1.5)  # a burst's duration, uniform in this range
+    # where the route the frames are labelled with starts: the ego itself (it then hides how far
+    # the ego is off its lane) or the centre of the ego's lane (a map route, as AlpaSim's); the
+    # dataset's layout records it and the closed-loop harness submits its route the same way
+    route_anchor: Literal["ego", "lane"] = "ego"
     workers: int = Field(1, ge=1, le=64)  # processes over the maps (merged in map order: same output)
 
 

@@ -53,13 +53,14 @@ def make_layout(params: ExtractParams) -> Layout:
     if params.source == "nuscenes":
         from lapla.data.sources.nuscenes import NUSCENES_CAMERAS
 
-        cameras, rig = NUSCENES_CAMERAS, {"source": "nuscenes calibrated_sensor"}
+        cameras, rig, anchor = NUSCENES_CAMERAS, {"source": "nuscenes calibrated_sensor"}, "ego"  # no route
     else:
         specs = camera_specs(params)
         cameras, rig = tuple(s.name for s in specs), {s.name: s.to_dict() for s in specs}
+        anchor = params.metadrive.route_anchor
     return Layout(cameras=cameras, history_frames=lay.history_frames, history_steps=lay.history_steps,
                   future_steps=lay.future_steps, dt=lay.dt, image_width=lay.image_width,
-                  image_height=lay.image_height, rig=rig)
+                  image_height=lay.image_height, rig=rig, route_anchor=anchor)
 
 
 def reject_reason(frame: Frame, layout: Layout, last_timestamp: dict[str, int]) -> str | None:

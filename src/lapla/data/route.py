@@ -107,14 +107,28 @@ def command_from_route(waypoints_rig) -> str | None:
     return command_from_points(*route_points(waypoints_rig))
 
 
-def route_waypoints(route: Route, s: float, pose, ahead_m=HARNESS_AHEAD_M) -> np.ndarray:
+def route_waypoints(route: Route, s: float, pose, ahead_m=HARNESS_AHEAD_M, anchor=None) -> np.ndarray:
     """(K, 3) rig-frame waypoints a harness submits at progress ``s`` along a world ``route`` for
     the ego at world ``pose`` (x, y, yaw): the points ``ahead_m`` along the route, shifted sideways
-    by the rig-frame lateral offset of the ego's projection (the route passes through the ego)."""
+    so that the route starts at the world point ``anchor`` (the centre of the ego's lane: an ego
+    off its lane's centre sees the route beside it, as a map route would), or, with ``anchor``
+    None, at the ego itself."""
     x, y, yaw = pose
     pts = route.ahead(s, (0.0, *ahead_m))
     c, sn = np.cos(yaw), np.sin(yaw)
     dx, dy = pts[:, 0] - x, pts[:, 1] - y
     rig = np.c_[c * dx + sn * dy, -sn * dx + c * dy, np.zeros(len(pts))]
-    rig[:, 1] -= rig[0, 1]
+    target = 0.0 if anchor is None else -sn * (anchor[0] - x) + c * (anchor[1] - y)
+    rig[:, 1] += target - rig[0, 1]
     return rig[1:]
+
+
+def lane_centre(vehicle) -> tuple[float, float] | None:
+    """World (x, y) of the centre line of a MetaDrive vehicle's current lane abreast of it, or
+    None when the vehicle is further than a lane width from it (off its lane)."""
+    lane = vehicle.lane
+    longitudinal, lateral = lane.local_coordinates(vehicle.position)
+    if abs(lateral) > lane.width:
+        return None
+    cx, cy = lane.position(longitudinal, 0.0)[:2]
+    return float(cx), float(cy)

@@ -66,6 +66,7 @@ GRID_RESOLUTION = 0.5
 AGENT_FIELDS = ("x", "y", "heading", "length", "width", "vx", "vy", "category")
 COMMANDS = ("left", "straight", "right")
 CATEGORY_VEHICLE, CATEGORY_PEDESTRIAN, CATEGORY_OTHER = 0, 1, 2
+ROUTE_ANCHORS = ("ego", "lane")  # where a frame's route starts (lapla.data.route.route_waypoints)
 
 
 @dataclass(frozen=True)
@@ -82,8 +83,18 @@ class Layout:
     grid_size: int = GRID_SIZE
     grid_resolution: float = GRID_RESOLUTION
     rig: dict = field(default_factory=dict, hash=False, compare=False)
+    # where the frames' route starts (lapla.data.route.route_waypoints): "lane", the centre of the
+    # ego's lane, or "ego", the ego itself (the default, written only when not "ego", so datasets
+    # made before the field existed read back unchanged); the closed-loop harness submits its
+    # route the same way to a planner trained on them
+    route_anchor: str = "ego"
+
+    def __post_init__(self):
+        if self.route_anchor not in ROUTE_ANCHORS:
+            raise ValueError(f"layout route_anchor {self.route_anchor!r}: must be one of {ROUTE_ANCHORS}")
 
     def to_json(self) -> str:
+        extra = {} if self.route_anchor == "ego" else {"route_anchor": self.route_anchor}
         return json.dumps(
             {
                 "schema_version": SCHEMA_VERSION,
@@ -97,6 +108,7 @@ class Layout:
                 "grid_size": self.grid_size,
                 "grid_resolution": self.grid_resolution,
                 "rig": self.rig,
+                **extra,
             },
             sort_keys=True,
         )

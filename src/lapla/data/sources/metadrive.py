@@ -38,7 +38,7 @@ from tqdm import tqdm
 from lapla.data import bev
 from lapla.data.camera_rig import CameraRig, CameraSpec, GroundMap
 from lapla.data.images import encode_png
-from lapla.data.route import Route, command_from_points, route_points, route_waypoints
+from lapla.data.route import Route, command_from_points, lane_centre, route_points, route_waypoints
 from lapla.data.schema import CATEGORY_VEHICLE, COMMANDS, Frame, Layout
 from lapla.data.vqa import templated_vqa
 
@@ -95,10 +95,10 @@ def route_polyline(env, spacing: float = 1.0) -> np.ndarray:
     return np.asarray(pts, np.float64)[:, :2]
 
 
-def route_at(route: Route, s: float, pose) -> tuple[int, np.ndarray, bool]:
+def route_at(route: Route, s: float, pose, anchor=None) -> tuple[int, np.ndarray, bool]:
     """(command id, route points, valid) at progress ``s`` and world ``pose``: what `lapla serve`
     derives from the waypoints the closed-loop harness submits there."""
-    points, ok = route_points(route_waypoints(route, s, pose))
+    points, ok = route_points(route_waypoints(route, s, pose, anchor=anchor))
     return COMMANDS.index(command_from_points(points, ok) or "straight"), points, ok
 
 
@@ -205,7 +205,7 @@ def run_episode(env, seed: int, params, rig: CameraRig, dt: float) -> tuple[list
             labels = rig.render(ground, tuple(pose), traffic[:, [0, 1, 2, 3, 4, 8]])
             images = [encode_png(rgb) for rgb in rig.colorize(labels)]
             start, end, _ = ego.lane_index
-            command, points, valid = route_at(route, s_route, pose)
+            command, points, valid = route_at(route, s_route, pose, lane_centre(ego) if params.route_anchor == "lane" else None)
             keyframes.append(
                 Keyframe(
                     timestamp_us=round(step * SIM_STEP * 1e6),
