@@ -101,11 +101,12 @@ def test_lane_anchored_waypoints_start_at_the_lane_centre():
     assert yawed[0, 1] < -0.39
 
 
-def test_lane_centre_of_a_metadrive_vehicle():
-    """lane_centre: the point of the vehicle's lane centre abreast of it; None off the lane."""
+def test_route_anchor_point_of_a_metadrive_vehicle():
+    """route_anchor_point: with "lane" the point of the vehicle's lane centre abreast of it, None
+    off the lane; with "ego" None (the route starts at the vehicle)."""
     from types import SimpleNamespace
 
-    from lapla.data.route import lane_centre
+    from lapla.data.route import route_anchor_point
 
     class Lane:  # a straight lane along x, centre y = 0, 3.5 m wide; lateral positive to the right
         width = 3.5
@@ -116,8 +117,9 @@ def test_lane_centre_of_a_metadrive_vehicle():
         def position(self, longitudinal, lateral):
             return np.array([longitudinal, -lateral])
 
-    assert lane_centre(SimpleNamespace(lane=Lane(), position=(12.0, 0.6))) == (12.0, 0.0)
-    assert lane_centre(SimpleNamespace(lane=Lane(), position=(12.0, 5.0))) is None
+    assert route_anchor_point(SimpleNamespace(lane=Lane(), position=(12.0, 0.6)), "lane") == (12.0, 0.0)
+    assert route_anchor_point(SimpleNamespace(lane=Lane(), position=(12.0, 5.0)), "lane") is None
+    assert route_anchor_point(SimpleNamespace(lane=Lane(), position=(12.0, 0.6)), "ego") is None
 
 
 def test_extract_labels_equal_what_the_server_derives():

@@ -37,7 +37,7 @@ import numpy as np
 
 from lapla.closed_loop import metrics
 from lapla.closed_loop.controller import Controller, Gains
-from lapla.data.route import HARNESS_AHEAD_M, lane_centre, route_waypoints
+from lapla.data.route import HARNESS_AHEAD_M, route_anchor_point, route_waypoints
 from lapla.data.sources.metadrive import route_polyline
 
 SIM_HZ = 10
@@ -251,7 +251,7 @@ def run_scenario(scenario, settings: RuntimeSettings, link: PlannerLink | None =
                                        linear_acceleration=((speed - prev_speed) * SIM_HZ, speed * yaw_rate, 0.0),
                                        angular_velocity=(0.0, 0.0, yaw_rate))
                     last_sent = k
-                    anchor = lane_centre(ego) if link.layout.route_anchor == "lane" else None
+                    anchor = route_anchor_point(ego, link.layout.route_anchor)
                     waypoints = route_waypoints(route, s_prev, (x, y, yaw), settings.route_ahead_m, anchor)
                     c.submit_route(uuid, waypoints_rig=waypoints, timestamp_us=t_us)
                     r = c.drive(uuid, time_now_us=t_us, time_query_us=t_us)

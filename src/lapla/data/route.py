@@ -123,9 +123,13 @@ def route_waypoints(route: Route, s: float, pose, ahead_m=HARNESS_AHEAD_M, ancho
     return rig[1:]
 
 
-def lane_centre(vehicle) -> tuple[float, float] | None:
-    """World (x, y) of the centre line of a MetaDrive vehicle's current lane abreast of it, or
-    None when the vehicle is further than a lane width from it (off its lane)."""
+def route_anchor_point(vehicle, route_anchor: str) -> tuple[float, float] | None:
+    """The ``anchor`` of :func:`route_waypoints` for a MetaDrive vehicle, the one choice extract and
+    the closed-loop harness share: with ``route_anchor`` "lane" the world (x, y) of the centre line
+    of its current lane abreast of it (None when it is further than a lane width from it, off its
+    lane); with "ego" None (the route starts at the vehicle)."""
+    if route_anchor != "lane":
+        return None
     lane = vehicle.lane
     longitudinal, lateral = lane.local_coordinates(vehicle.position)
     if abs(lateral) > lane.width:

@@ -38,7 +38,7 @@ from tqdm import tqdm
 from lapla.data import bev
 from lapla.data.camera_rig import CameraRig, CameraSpec, GroundMap
 from lapla.data.images import encode_png
-from lapla.data.route import Route, command_from_points, lane_centre, route_points, route_waypoints
+from lapla.data.route import Route, command_from_points, route_anchor_point, route_points, route_waypoints
 from lapla.data.schema import CATEGORY_VEHICLE, COMMANDS, Frame, Layout
 from lapla.data.vqa import templated_vqa
 
@@ -205,7 +205,7 @@ def run_episode(env, seed: int, params, rig: CameraRig, dt: float) -> tuple[list
             labels = rig.render(ground, tuple(pose), traffic[:, [0, 1, 2, 3, 4, 8]])
             images = [encode_png(rgb) for rgb in rig.colorize(labels)]
             start, end, _ = ego.lane_index
-            command, points, valid = route_at(route, s_route, pose, lane_centre(ego) if params.route_anchor == "lane" else None)
+            command, points, valid = route_at(route, s_route, pose, route_anchor_point(ego, params.route_anchor))
             keyframes.append(
                 Keyframe(
                     timestamp_us=round(step * SIM_STEP * 1e6),
