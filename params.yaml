@@ -41,6 +41,7 @@ extract:
     noise_rate_hz: 0.1               # bursts per second; frames whose future holds one are dropped
     noise_burst_s: [0.5, 1.5]
     route_anchor: ego                # where the frames' route starts: ego (the ego) | lane (its lane's centre, as a map route)
+    expert_lane_change: false        # the IDM expert keeps its lane (true: MetaDrive's IDM, which changes lanes to pass)
     workers: 2                       # processes over the maps (the output depends on this number)
   nuscenes:
     dataroot: null                 # a local nuScenes root; set with source: nuscenes

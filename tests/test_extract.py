@@ -322,3 +322,26 @@ def test_steering_noise_bursts_are_seeded_bounded_and_off_by_default():
     runs = np.split(values, np.flatnonzero(np.diff(values)) + 1)
     lengths = [len(r) for r in runs[:-1] if r[0] != 0]  # the last run may be cut by the sequence's end
     assert lengths and min(lengths) >= 5 and max(lengths) <= 15, lengths
+
+
+def test_expert_lane_change_reaches_the_ego_policy_only(monkeypatch):
+    """``expert_lane_change: false`` turns MetaDrive's IDM lane changes off for the ego's policy
+    (the class the env is built with), and leaves them to IDM itself when true."""
+    import metadrive.envs
+    from metadrive.policy.idm_policy import IDMPolicy
+
+    from lapla.config import validate_section
+    from lapla.data.sources.metadrive import make_env, noisy_idm_policy
+
+    def idm_init(self, *args, **kwargs):  # IDMPolicy's own __init__ needs a running engine
+        self.enable_lane_change = True
+
+    monkeypatch.setattr(IDMPolicy, "__init__", idm_init)
+    assert noisy_idm_policy(False)().enable_lane_change is False
+    assert noisy_idm_policy(True)().enable_lane_change is True
+    monkeypatch.setattr(metadrive.envs, "MetaDriveEnv", lambda config: config)  # the config make_env builds
+    params = tiny_params()["extract"]
+    for lane_change in (True, False):
+        md = validate_section("extract", {**params, "metadrive": {**params["metadrive"],
+                                                                 "expert_lane_change": lane_change}}).metadrive
+        assert make_env(md, 1)["agent_policy"] is noisy_idm_policy(lane_change)

@@ -53,6 +53,10 @@ class MetaDriveParams(Section):
     # the ego is off its lane) or the centre of the ego's lane (a map route, as AlpaSim's); the
     # dataset's layout records it and the closed-loop harness submits its route the same way
     route_anchor: Literal["ego", "lane"] = "ego"
+    # MetaDrive's IDM expert changes lanes to pass slower traffic (its default, true); false: it keeps
+    # the lane it starts in, so every label follows the route's lane (a lane change the inputs cannot
+    # foretell otherwise teaches the planner to drift halfway into the next lane)
+    expert_lane_change: bool = True
     workers: int = Field(1, ge=1, le=64)  # processes over the maps (merged in map order: same output)
 
 

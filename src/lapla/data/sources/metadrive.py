@@ -1,10 +1,12 @@
 """The embedded default source: MetaDrive (0.4.3) in no-render mode, cameras from our own rig.
 
 Collection: one episode per procedural map seed, driven by MetaDrive's deterministic IDM policy
-among IDM traffic. Map seeds ``start_seed .. start_seed + train_maps - 1`` are the train split,
-the next ``val_maps`` seeds are val, so no map is in both splits. The simulator steps at 10 Hz
-(physics 0.02 s x decision_repeat 5); every ``dt`` seconds is a keyframe, where the ego pose,
-the traffic boxes and the four camera views (:mod:`lapla.data.camera_rig`) are recorded.
+among IDM traffic (the ego's IDM passes slower traffic by changing lanes unless
+``expert_lane_change`` is false; the traffic's always may). Map seeds ``start_seed ..
+start_seed + train_maps - 1`` are the train split, the next ``val_maps`` seeds are val, so no map
+is in both splits. The simulator steps at 10 Hz (physics 0.02 s x decision_repeat 5); every ``dt``
+seconds is a keyframe, where the ego pose, the traffic boxes and the four camera views
+(:mod:`lapla.data.camera_rig`) are recorded.
 Frames are then cut from the keyframe sequence: keyframe k becomes a frame when its P history
 poses, H history camera frames and F future poses all exist.
 
@@ -62,13 +64,19 @@ class Keyframe:
 
 
 @functools.cache
-def noisy_idm_policy():
+def noisy_idm_policy(lane_change: bool = True):
+    """The ego's policy class: MetaDrive's IDM expert (which, with ``lane_change`` false, keeps its
+    lane: ``extract.metadrive.expert_lane_change``)."""
     from metadrive.policy.idm_policy import IDMPolicy
 
     class NoisyIDM(IDMPolicy):
         """MetaDrive's IDM expert, plus ``steer_offset`` on its steering while that is non-zero."""
 
         steer_offset = 0.0
+
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.enable_lane_change = self.enable_lane_change and lane_change
 
         def act(self, *args, **kwargs):
             action = super().act(*args, **kwargs)
@@ -134,7 +142,7 @@ def make_env(params, num_scenarios: int):
     return MetaDriveEnv(
         dict(
             use_render=False,
-            agent_policy=noisy_idm_policy(),
+            agent_policy=noisy_idm_policy(params.expert_lane_change),
             start_seed=params.start_seed,
             num_scenarios=num_scenarios,
             traffic_density=params.traffic_density,
