@@ -324,7 +324,7 @@ def test_steering_noise_bursts_are_seeded_bounded_and_off_by_default():
     assert lengths and min(lengths) >= 5 and max(lengths) <= 15, lengths
 
 
-def test_expert_lane_change_reaches_the_ego_policy_only(monkeypatch):
+def test_expert_lane_change_reaches_the_ego_policy(monkeypatch):
     """``expert_lane_change: false`` turns MetaDrive's IDM lane changes off for the ego's policy
     (the class the env is built with), and leaves them to IDM itself when true."""
     import metadrive.envs
