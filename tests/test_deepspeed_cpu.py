@@ -107,6 +107,13 @@ def run(mode):
 
 for mode in sys.argv[2:]:  # several DeepSpeed modes share one launch: imports cost more than training
     run(mode)
+# Every result is on disk. Leave without the interpreter's teardown: gloo's and DeepSpeed's C++
+# threads, destroyed unjoined at exit, abort the process now and then ("terminate called without
+# an active exception", SIGABRT) after a run that succeeded.
+if torch.distributed.is_initialized():
+    torch.distributed.destroy_process_group()
+sys.stdout.flush(); sys.stderr.flush()
+os._exit(0)
 """
 
 

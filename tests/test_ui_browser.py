@@ -207,6 +207,55 @@ def header(name: str) -> str:
     return f'[data-testid="sort-header-{name}"]'
 
 
+def sweep_until(driver, what: str, seen) -> None:
+    """Wait up to WAIT s for ``seen(driver)`` to be true somewhere along the runs table. AG Grid
+    renders only the columns in sight, and where a column lies depends on the other columns'
+    widths (the machine's fonts): sweep the table from its left end to its right end, 400 px at a
+    time, until it is; the table is left at its left end."""
+    import time
+
+    deadline = time.monotonic() + WAIT
+    sweep = """const v = document.querySelector('.ag-body-horizontal-scroll-viewport');
+               if (!v) return -1; v.scrollLeft = arguments[0]; return v.scrollWidth - v.clientWidth;"""
+    try:
+        while True:
+            offset, end = 0, 0
+            while offset <= end:
+                end = driver.execute_script(sweep, offset)
+                time.sleep(0.25)  # the grid renders the columns now in sight
+                if seen(driver):
+                    return
+                offset += 400
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no {what} on {driver.current_url} within {WAIT} s")
+    finally:
+        driver.execute_script(sweep, 0)
+
+
+def wait_for_header(driver, name: str) -> None:
+    from selenium.webdriver.common.by import By
+
+    sweep_until(driver, f"column header {name!r}", lambda d: d.find_elements(By.CSS_SELECTOR, header(name)))
+
+
+def wait_for_cells(driver, row_index: str, *texts: str) -> None:
+    """Each of ``texts`` in a cell of the runs table's row ``row_index`` (not necessarily in sight together)."""
+    from selenium.common.exceptions import StaleElementReferenceException
+    from selenium.webdriver.common.by import By
+
+    missing = set(texts)
+
+    def seen(d):
+        try:
+            for row in d.find_elements(By.CSS_SELECTOR, f'.ag-center-cols-container .ag-row[row-index="{row_index}"]'):
+                missing.difference_update({t for t in missing if t in row.text})
+        except StaleElementReferenceException:
+            pass  # re-rendered: the next poll reads it again
+        return not missing
+
+    sweep_until(driver, f"cells {texts} in row {row_index}", seen)
+
+
 # ------------------------------------------------------------------ the views
 
 def test_printed_url_opens_the_runs_table_with_the_headline_columns(ui_page, server, store, tmp_path):
@@ -217,19 +266,14 @@ def test_printed_url_opens_the_runs_table_with_the_headline_columns(ui_page, ser
     wait_for(ui_page, '[data-testid="saved-views-trigger"]', ui.VIEW_NAME)  # the saved view is the one shown
     for name in EXPERIMENTS:  # the runs have loaded (the view's columns render with them)
         wait_for(ui_page, ".ag-pinned-left-cols-container .ag-row", name)
-    for name in ["Version", *ui.HEADLINE_METRICS]:  # the headline columns (the params are further right)
-        wait_for(ui_page, header(name))
+    for name in ["Version", *ui.HEADLINE_METRICS, *ui.HEADLINE_PARAMS]:  # the headline columns
+        wait_for_header(ui_page, name)
     for name, exp in EXPERIMENTS.items():  # each pipeline execution is a row: its commit and its numbers
         index = wait_for(ui_page, ".ag-pinned-left-cols-container .ag-row", name, attribute="row-index")
         commit = store["parents"][name]["commit"][:6]
-        wait_for(ui_page, f'.ag-center-cols-container .ag-row[row-index="{index}"]', commit, f"{exp['sr']:g}",
-                 f"{exp['l2']:g}")
+        wait_for_cells(ui_page, index, commit, f"{exp['sr']:g}", f"{exp['l2']:g}")
     assert "Send your first trace" not in ui_page.find_element(By.TAG_NAME, "body").text  # not the GenAI overview
     screenshot(ui_page, tmp_path, "runs")
-    # AG Grid renders the columns in sight only: scroll the table to its right end for the params
-    ui_page.execute_script("document.querySelector('.ag-body-horizontal-scroll-viewport').scrollLeft = 1e6")
-    for param in ui.HEADLINE_PARAMS:
-        wait_for(ui_page, header(param))
 
 
 def test_compare_view_shows_both_pipeline_runs(ui_page, server, store, tmp_path):

@@ -11,7 +11,6 @@ and ``<output>/summary.json`` (the aggregate per row, and per row the scenario i
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 from pathlib import Path
 
 from lapla.config.eval_closed import EXPERT
@@ -32,15 +31,14 @@ def _shard(args) -> tuple[list[dict], dict]:
 def score(params, planners: dict[str, str], scenarios: str, output: str, workers: int = 2) -> dict:
     """{row: aggregate} of every planner row on ``scenarios`` (see the module docstring)."""
     from lapla.closed_loop import metrics
-    from lapla.closed_loop.shard import write_rows
+    from lapla.closed_loop.shard import run_in_processes, write_rows
 
     rows = {k: v for k, v in planners.items() if k != EXPERT}
     run_params = params.model_copy(update={"scenarios": str(scenarios), "planners": rows, "shards": workers,
                                            "workers": 1, "gif_scenarios": []})  # the pool below is the parallelism
     out = Path(output)
     jobs = [(run_params, row, shard, out / "shards") for row in planners for shard in range(workers)]
-    with mp.get_context("spawn").Pool(workers) as pool:
-        results = pool.map(_shard, jobs, chunksize=1)
+    results = run_in_processes(_shard, [(job,) for job in jobs], processes=workers)
     summary = {"scenarios": str(scenarios), "rows": {}}
     for row in planners:
         mine = [r for (job, r) in zip(jobs, results) if job[1] == row]

@@ -52,10 +52,8 @@ def run_shard(params, row: str, shard: int, out_dir: str | Path, gif_dir: str | 
     if n == 1:
         parts = [drive_part(params, row, todo, str(gif_dir), progress, 0)]
     else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(n, initializer=_worker_init) as pool:
-            parts = pool.starmap(drive_part, [(params, row, todo[w::n], str(gif_dir), progress, w) for w in range(n)])
+        parts = run_in_processes(drive_part, [(params, row, todo[w::n], str(gif_dir), progress, w) for w in range(n)],
+                                 initializer=_worker_init)
     done = {sid: (r, t) for part in parts for sid, r, t in part["scenarios"]}
     rows = [done[sid][0] for sid in todo]
     timing = {"row": row, "shard": shard, "scenarios": todo, "workers": n,
@@ -72,6 +70,29 @@ def run_shard(params, row: str, shard: int, out_dir: str | Path, gif_dir: str | 
     write_rows(rows, out / "scenarios.csv")
     (out / "timing.json").write_text(json.dumps(timing, indent=1))
     return timing
+
+
+def run_in_processes(fn, calls: list[tuple], processes: int | None = None, initializer=None) -> list:
+    """``[fn(*args) for args in calls]`` on ``processes`` spawned processes (one per call by default),
+    results in the calls' order.
+
+    Not ``multiprocessing.Pool``: there a worker that dies (a simulator crash) leaves the caller
+    waiting for its result forever; here it raises ``BrokenProcessPool``. On any exception,
+    including SIGTERM's SystemExit and Ctrl-C, the workers are terminated (each unwinds through
+    its SIGTERM handler, stopping its planner server) instead of being waited for."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(processes or len(calls), mp_context=mp.get_context("spawn"), initializer=initializer)
+    try:
+        results = list(pool.map(fn, *zip(*calls)))
+    except BaseException:
+        for proc in list(pool._processes.values()):  # no public terminate before Python 3.14
+            proc.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+    return results
 
 
 def _worker_init() -> None:
