@@ -34,6 +34,7 @@ extract:
     start_seed: 1000
     episode_seconds: 40
     map_blocks: 4
+    map_kinds: random                # random (MetaDrive's own block mix, map_blocks blocks) | scenario_pool (the closed-loop generator's map kinds, other seeds)
     traffic_density: 0.2
     lane_line_width: 0.15
     recovery_share: 0.5              # DART-style recovery data: episodes with steering-noise bursts

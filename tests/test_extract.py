@@ -345,3 +345,46 @@ def test_expert_lane_change_reaches_the_ego_policy(monkeypatch):
         md = validate_section("extract", {**params, "metadrive": {**params["metadrive"],
                                                                  "expert_lane_change": lane_change}}).metadrive
         assert make_env(md, 1)["agent_policy"] is noisy_idm_policy(lane_change)
+
+
+def test_scenario_pool_maps_drive_the_generators_block_strings(monkeypatch):
+    """``map_kinds: scenario_pool``: map seed start_seed + i is built on the closed-loop generator's
+    block string MAP_POOL[i mod 20] (a new env whenever the string changes, one engine per process);
+    ``random`` keeps MetaDrive's procedural maps of ``map_blocks`` blocks."""
+    import types
+
+    import metadrive.envs
+
+    from lapla.closed_loop import scenarios
+    from lapla.config import validate_section
+    from lapla.data.sources import metadrive as md_source
+
+    assert scenarios.MAP_POOL is md_source.MAP_POOL  # one map mix for the generator and extract
+    params = tiny_params()["extract"]
+
+    def section(kinds):
+        return validate_section("extract", {**params, "metadrive": {**params["metadrive"], "map_kinds": kinds}}).metadrive
+
+    random_, pool = section("random"), section("scenario_pool")
+    start = pool.start_seed
+    assert [md_source.map_of(random_, start + i) for i in range(3)] == [random_.map_blocks] * 3
+    assert [md_source.map_of(pool, start + i) for i in (0, 1, 20, 27)] == ["CS", "CX", "CS", md_source.MAP_POOL[7]]
+    built = []
+
+    class FakeEnv:  # records the map each env is built on; its episode ends at once
+        def __init__(self, config):
+            built.append(config["map"])
+            self.closed = False
+
+        def close(self):
+            self.closed = True
+
+    monkeypatch.setattr(metadrive.envs, "MetaDriveEnv", FakeEnv)
+    monkeypatch.setattr(md_source, "run_episode", lambda env, seed, *a: ([], [], {"recovery": False, "crashed": False}))
+    monkeypatch.setattr(md_source, "CameraRig", lambda cameras: None)
+    try:
+        for seed in (start, start + 20, start + 1):
+            md_source._episode((seed, "train"), pool, types.SimpleNamespace(dt=0.5), [], num_scenarios=30)
+    finally:
+        md_source._close_env()
+    assert built == ["CS", "CX"]  # seeds 0 and 20 share "CS"'s env; seed 1 needs "CX"'s

@@ -30,13 +30,11 @@ from typing import Annotated
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from lapla.data.sources.metadrive import MAP_POOL  # the generator's map mix (extract's scenario_pool too)
+
 BLOCKS = "SCXTOrRyY"  # the MetaDrive block letters the generator and the validator accept
 MIN_ROUTE_M = 40.0
 
-# The generator's map mix: turns, intersections, T-junctions, roundabouts, ramps and merges, with
-# the interesting block first (the ~20 s of a scenario cover the first two or three blocks).
-MAP_POOL = ("CS", "CX", "XC", "XS", "TC", "TS", "OC", "OS", "CO", "SO", "XO", "OX", "CT", "rC", "yC", "SXC", "CCX",
-            "TX", "OT", "SC")
 DENSITIES = (0.1, 0.15, 0.2, 0.3)
 
 

@@ -40,6 +40,10 @@ class MetaDriveParams(Section):
     start_seed: NonNegInt = 1000
     episode_seconds: float = Field(30.0, ge=5, le=600)
     map_blocks: int = Field(4, ge=1, le=12)
+    # which maps the episodes drive: random (MetaDrive's procedural maps of map_blocks blocks, drawn
+    # from its own block mix) | scenario_pool (map seed i drives the block string MAP_POOL[i mod 20]
+    # of the closed-loop scenario generator: the same kinds of map, other seeds)
+    map_kinds: Literal["random", "scenario_pool"] = "random"
     traffic_density: float = Field(0.15, ge=0, le=1)
     lane_line_width: float = Field(0.15, gt=0, le=1)
     # recovery data (DART-style): in this share of the episodes (chosen by map seed) the expert's

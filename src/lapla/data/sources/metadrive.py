@@ -132,9 +132,25 @@ class SteeringNoise:
         return self.offset
 
 
-def make_env(params, num_scenarios: int):
-    """A no-render MetaDrive env with IDM ego (:class:`NoisyIDM`) and IDM traffic; the asset
-    download is disabled."""
+# The closed-loop scenario generator's map mix (lapla.closed_loop.scenarios): turns, intersections,
+# T-junctions, roundabouts, ramps and merges, with the interesting block first (the ~20 s of a
+# scenario cover the first two or three blocks). With map_kinds: scenario_pool, the training and
+# validation maps are drawn from it too (map seed start_seed + i drives MAP_POOL[i mod 20]).
+MAP_POOL = ("CS", "CX", "XC", "XS", "TC", "TS", "OC", "OS", "CO", "SO", "XO", "OX", "CT", "rC", "yC", "SXC", "CCX",
+            "TX", "OT", "SC")
+
+
+def map_of(params, seed: int) -> int | str:
+    """The MetaDrive ``map`` config of map seed ``seed``: a block count (map_kinds random) or the
+    block string of the scenario pool."""
+    if params.map_kinds == "scenario_pool":
+        return MAP_POOL[(seed - params.start_seed) % len(MAP_POOL)]
+    return params.map_blocks
+
+
+def make_env(params, num_scenarios: int, map_config: int | str | None = None):
+    """A no-render MetaDrive env with IDM ego (:class:`NoisyIDM`) and IDM traffic on ``map_config``
+    (default ``params.map_blocks``); the asset download is disabled."""
     from metadrive.engine.base_engine import BaseEngine
     from metadrive.envs import MetaDriveEnv
 
@@ -146,7 +162,7 @@ def make_env(params, num_scenarios: int):
             start_seed=params.start_seed,
             num_scenarios=num_scenarios,
             traffic_density=params.traffic_density,
-            map=params.map_blocks,
+            map=params.map_blocks if map_config is None else map_config,
             horizon=int(params.episode_seconds / SIM_STEP) + 10,
             out_of_road_done=False,
             crash_vehicle_done=False,
@@ -298,10 +314,13 @@ def _agents_in_ego_frame(traffic: np.ndarray, origin: np.ndarray) -> np.ndarray:
 
 def _episode(job: tuple[int, str], params, layout: Layout, cameras: list[CameraSpec], num_scenarios: int):
     """One map seed -> (frames, trajectory row or None, counts); the env is made once per process."""
-    global _ENV, _RIG
-    if _ENV is None:
-        _ENV, _RIG = make_env(params, num_scenarios=num_scenarios), CameraRig(cameras)
+    global _ENV, _RIG, _ENV_MAP
     seed, split = job
+    if _ENV is not None and _ENV_MAP != map_of(params, seed):  # one engine per process: close it first
+        _close_env()
+    if _ENV is None:
+        _ENV_MAP = map_of(params, seed)
+        _ENV, _RIG = make_env(params, num_scenarios=num_scenarios, map_config=_ENV_MAP), CameraRig(cameras)
     counts: collections.Counter = collections.Counter()
     keys, polygons, facts = run_episode(_ENV, seed, params, _RIG, layout.dt)
     counts["episodes"] += 1
@@ -316,14 +335,14 @@ def _episode(job: tuple[int, str], params, layout: Layout, cameras: list[CameraS
     return frames, trajectory, counts
 
 
-_ENV = _RIG = None
+_ENV = _RIG = _ENV_MAP = None
 
 
 def _close_env() -> None:
-    global _ENV, _RIG
+    global _ENV, _RIG, _ENV_MAP
     if _ENV is not None:
         _ENV.close()
-    _ENV = _RIG = None
+    _ENV = _RIG = _ENV_MAP = None
 
 
 def collect(params, layout: Layout, cameras: list[CameraSpec], counts: collections.Counter,
