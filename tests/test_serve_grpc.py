@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from pathlib import Path
 
 import grpc
 import numpy as np
@@ -389,3 +390,30 @@ def test_memory_stays_flat_over_many_sessions(client, planner):
     after = soak(100, 300)
     print(f"RSS {warm / 2**20:.1f} MB after 100 sessions, {after / 2**20:.1f} MB after 400")
     assert after - warm < 16 * 2**20, f"RSS grew {(after - warm) / 2**20:.1f} MB over 300 sessions"
+
+
+def test_serving_a_planner_does_not_import_lightning(planner_dir):
+    """`lapla serve`'s path (load the planner, tokenise views, plan) stays free of Lightning and
+    DeepSpeed: they are training's, and importing Lightning costs ~13 s of a laptop core at every
+    server start (the closed loop starts one per worker and shard)."""
+    import subprocess
+    import sys
+
+    from conftest import venv_env
+
+    code = f"""
+import sys
+import numpy as np
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+from conftest import FrameFactory
+from lapla.vla.planner import Planner
+planner = Planner.load({str(planner_dir)!r})
+frame = FrameFactory()()
+out = planner.plan({{"images": list(frame.images), "ego_history": frame.ego_history, "command": "straight"}})
+assert np.isfinite(out["plan"]).all() and out["plan"].shape[-1] == 3
+print(sorted(m for m in ("lightning", "pytorch_lightning", "deepspeed", "torchmetrics") if m in sys.modules))
+"""
+    proc = subprocess.run([sys.executable, "-c", code], env=venv_env(OMP_NUM_THREADS="1"), capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.strip().splitlines()[-1] == "[]", proc.stdout

@@ -45,7 +45,6 @@ from transformers.models.emu3.modeling_emu3 import Emu3TextModel
 from lapla.prior import kdisk
 from lapla.vla.heads import MLP, with_heading
 from lapla.vla.model import LaPlaModel, adapt_backbone
-from lapla.vla.module import VLAModule
 from lapla.vla.sequence import IGNORE, SequenceLayout, instruction_table
 
 _CODEBOOK: np.ndarray | None = None
@@ -360,23 +359,3 @@ class ARTokensModel(LaPlaModel):
     def export_extra(self) -> dict:
         return {"kdisk_codebook": self.codebook.cpu().tolist(), "action_token_ids": list(self.action_ids),
                 "base_vocab": self.base_vocab}
-
-
-class ARModule(VLAModule):
-    """Cross-entropy on the action tokens (+ ``vqa_weight`` x the VQA answers' cross-entropy);
-    validation decodes greedily (the inherited ``validation_step`` calls the model's forward)."""
-
-    def losses(self, batch: dict) -> dict:
-        out = self.model.teacher_forced(batch, with_vqa=self.params.uses_vqa)
-        logits, labels = out["action_logits"], out["action_labels"]
-        ce = F.cross_entropy(logits.flatten(0, 1).float(), labels.flatten(), ignore_index=IGNORE)
-        res = {"loss_plan": ce, "loss": ce}
-        with torch.no_grad():
-            keep = labels != IGNORE
-            res["token_accuracy"] = (logits.argmax(-1)[keep] == labels[keep]).float().mean()
-        if "vqa_logits" in out:
-            vqa = F.cross_entropy(out["vqa_logits"].flatten(0, 1).float(), batch["vqa_labels"].flatten(),
-                                  ignore_index=IGNORE)
-            res["loss_vqa"] = vqa
-            res["loss"] = ce + self.params.vqa_weight * vqa
-        return res

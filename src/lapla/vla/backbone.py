@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from transformers import Emu3Config, Emu3ForConditionalGeneration
 
+from lapla.data.images import decode_image
 from lapla.vla.tokenizer import load_tokenizer, train_tokenizer
 
 SPEC = "lapla_backbone.json"
@@ -176,3 +177,11 @@ def visual_token_ids(model, pixels: torch.Tensor, chunk: int = 64) -> torch.Tens
 
 def parameter_count(model) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+def frame_images(images: list, image_size: int, blank: bool = False) -> torch.Tensor:
+    """A frame's (H+1)*C views (encoded bytes or (H, W, 3) uint8 arrays) -> pixels (M, 3, S, S)."""
+    arrays = [decode_image(im) if isinstance(im, (bytes, bytearray, memoryview)) else np.asarray(im) for im in images]
+    if blank:
+        arrays = [np.zeros_like(a) for a in arrays]
+    return to_pixels(arrays, image_size)

@@ -16,10 +16,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from lapla.data.images import decode_image
 from lapla.data.route import ROUTE_POINTS
 from lapla.data.shards import iter_frames
-from lapla.vla.backbone import to_pixels, visual_token_ids
+from lapla.vla.backbone import frame_images, to_pixels, visual_token_ids  # noqa: F401 (frame_images: re-exported)
 from lapla.vla.sequence import IGNORE, history_features, vqa_tokens
 
 COLUMNS = ["sample_id", "images", "ego_history", "history_valid", "ego_future", "future_valid", "command", "vqa",
@@ -40,14 +39,6 @@ class Encoded:
 
     def __len__(self):
         return len(self.sample_id)
-
-
-def frame_images(images: list, image_size: int, blank: bool = False) -> torch.Tensor:
-    """A frame's (H+1)*C views (encoded bytes or (H, W, 3) uint8 arrays) -> pixels (M, 3, S, S)."""
-    arrays = [decode_image(im) if isinstance(im, (bytes, bytearray, memoryview)) else np.asarray(im) for im in images]
-    if blank:
-        arrays = [np.zeros_like(a) for a in arrays]
-    return to_pixels(arrays, image_size)
 
 
 def read_rows(root: str, split: str, limit: int = 0) -> list[dict]:

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from lapla.vla.heads import bon_loss, select, select_loss
+from lapla.vla.sequence import IGNORE
 
 LAST = "last.ckpt"
 HORIZONS = (1.0, 2.0, 3.0)
@@ -148,6 +149,26 @@ class VLAModule(L.LightningModule):
         super().train(mode)
         self.model.train(mode)  # keeps the frozen parts in eval mode
         return self
+
+
+class ARModule(VLAModule):
+    """Cross-entropy on the action tokens (+ ``vqa_weight`` x the VQA answers' cross-entropy);
+    validation decodes greedily (the inherited ``validation_step`` calls the model's forward)."""
+
+    def losses(self, batch: dict) -> dict:
+        out = self.model.teacher_forced(batch, with_vqa=self.params.uses_vqa)
+        logits, labels = out["action_logits"], out["action_labels"]
+        ce = F.cross_entropy(logits.flatten(0, 1).float(), labels.flatten(), ignore_index=IGNORE)
+        res = {"loss_plan": ce, "loss": ce}
+        with torch.no_grad():
+            keep = labels != IGNORE
+            res["token_accuracy"] = (logits.argmax(-1)[keep] == labels[keep]).float().mean()
+        if "vqa_logits" in out:
+            vqa = F.cross_entropy(out["vqa_logits"].flatten(0, 1).float(), batch["vqa_labels"].flatten(),
+                                  ignore_index=IGNORE)
+            res["loss_vqa"] = vqa
+            res["loss"] = ce + self.params.vqa_weight * vqa
+        return res
 
 
 class LastCheckpoint(L.Callback):
@@ -428,16 +449,11 @@ def _quiet(*_args, **_kwargs) -> None:
 
 def build_module(params, layout, backbone, tok, prior, n_visual: int, seed: int, config: dict | None = None):
     """Seeded construction of the model (LoRA + heads) and its LightningModule."""
+    from lapla.vla.build import build_model
+
     L.seed_everything(seed, workers=True, verbose=False)
-    if params.variant == "ar_tokens":
-        from lapla.vla.ar_tokens import ARTokensModel as cls
-    else:
-        from lapla.vla.model import LaPlaModel as cls
-    model = cls(backbone, tok, prior, params, layout.future_steps, layout.history_steps, n_visual, layout.dt)
-    if params.variant == "ar_tokens":
-        from lapla.vla.ar_tokens import ARModule as mcls
-    else:
-        mcls = VLAModule
+    model = build_model(params, layout, backbone, tok, prior, n_visual)
+    mcls = ARModule if params.variant == "ar_tokens" else VLAModule
     return model, mcls(model, params, layout.dt, config)
 
 

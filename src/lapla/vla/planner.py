@@ -155,7 +155,7 @@ class Planner:
         from lapla.data.schema import Layout
         from lapla.prior.frozen import load_frozen
         from lapla.vla.backbone import load_backbone
-        from lapla.vla.module import build_module
+        from lapla.vla.build import build_model, seed_all
 
         path = resolve_planner(path)
         config = json.loads((path / CONFIG).read_text())
@@ -166,11 +166,11 @@ class Planner:
         prior = load_frozen(path / "prior")
         if prior.artifact_sha256 != config["prior_sha256"]:
             raise ValueError(f"{path}/prior: sha256 {prior.artifact_sha256} is not the planner's {config['prior_sha256']}")
+        codebook = None
         if params.variant == "ar_tokens":
-            from lapla.vla.ar_tokens import set_codebook
-
-            set_codebook(np.asarray(config["extra"]["kdisk_codebook"], np.float32))
-        model, _ = build_module(params, layout, backbone, tok, prior, config["n_visual"], 0)
+            codebook = np.asarray(config["extra"]["kdisk_codebook"], np.float32)
+        seed_all(0)  # as training's build_module(seed 0) seeds (the trained tensors are then loaded)
+        model = build_model(params, layout, backbone, tok, prior, config["n_visual"], codebook=codebook)
         model.load_trainable(load_safetensors(path / TRAINED))
         model.eval()
         return cls(model, params, layout, backbone, config)
@@ -178,8 +178,7 @@ class Planner:
     def batch(self, observation: dict, blank: bool = False) -> dict:
         from lapla.data.route import ROUTE_POINTS
         from lapla.data.schema import COMMANDS
-        from lapla.vla.backbone import visual_token_ids
-        from lapla.vla.data import frame_images
+        from lapla.vla.backbone import frame_images, visual_token_ids
         from lapla.vla.sequence import history_features
 
         lay = self.layout
