@@ -16,7 +16,9 @@ REPO = Path(__file__).resolve().parents[1]
 PARAMS_PATH = REPO / "params.yaml"
 
 # The shrink every end-to-end test runs on: two tiny maps (one train, one val), a short corpus.
-TINY_METADRIVE = {"train_maps": 1, "val_maps": 1, "episode_seconds": 8, "map_blocks": 2, "recovery_share": 0.0}
+# one process: the stage tests need no worker pool (test_extract's metadrive_run keeps two, the default)
+TINY_METADRIVE = {"train_maps": 1, "val_maps": 1, "episode_seconds": 8, "map_blocks": 2, "recovery_share": 0.0,
+                  "workers": 1}
 TINY_BICYCLE = {"trajectories": 50}
 
 

@@ -179,7 +179,9 @@ def test_run_fails_without_any_frame(tmp_path, monkeypatch):
 @pytest.fixture(scope="module")
 def metadrive_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("metadrive")
-    base, params = sections(tiny_params(output=str(root / "extract")))
+    raw = tiny_params(output=str(root / "extract"))
+    raw["extract"]["metadrive"]["workers"] = 2  # the default's worker pool, one map each
+    base, params = sections(raw)
     report = extract.run(params, base)
     return root / "extract", params, report
 
