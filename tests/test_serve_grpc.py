@@ -394,8 +394,8 @@ def test_memory_stays_flat_over_many_sessions(client, planner):
 
 def test_serving_a_planner_does_not_import_lightning(planner_dir):
     """`lapla serve`'s path (load the planner, tokenise views, plan) stays free of Lightning and
-    DeepSpeed: they are training's, and importing Lightning costs ~13 s of a laptop core at every
-    server start (the closed loop starts one per worker and shard)."""
+    DeepSpeed: they are training's, and importing Lightning added a fifth to every server start
+    (the closed loop starts one per worker and shard)."""
     import subprocess
     import sys
 

@@ -1,5 +1,6 @@
-"""Construction of a planner's model from its config, without Lightning (which `lapla serve`
-need not import: some 13 s of start-up on a laptop core).
+"""Construction of a planner's model from its config, without Lightning, which `lapla serve`
+need not import (loading the default planner in a fresh process took 15.6 s of CPU without it
+against 19.1 s with it, the mean of three each, on a 2-core AMD EPYC under load).
 
 :func:`build_model` is the one place a variant name picks its model class; training wraps the
 model in its LightningModule (:func:`lapla.vla.module.build_module`), serving loads the trained
