@@ -376,7 +376,7 @@ def test_scenario_pool_maps_drive_the_generators_block_strings(monkeypatch):
     class FakeEnv:  # records the map each env is built on; its episode ends at once
         def __init__(self, config):
             built.append(config["map"])
-            self.closed = False
+            self.config, self.closed = config, False
 
         def close(self):
             self.closed = True

@@ -182,7 +182,7 @@ def test_planner_tokenises_each_view_once(setup, trained):
     from lapla.data.images import decode_image
     from lapla.data.shards import iter_frames
     from lapla.vla.backbone import visual_token_ids
-    from lapla.vla.data import frame_images
+    from lapla.vla.backbone import frame_images
     from lapla.vla.planner import Planner, export_planner
 
     tmp, layout, data, _ = setup

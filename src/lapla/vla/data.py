@@ -18,7 +18,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from lapla.data.route import ROUTE_POINTS
 from lapla.data.shards import iter_frames
-from lapla.vla.backbone import frame_images, to_pixels, visual_token_ids  # noqa: F401 (frame_images: re-exported)
+from lapla.vla.backbone import frame_images, to_pixels, visual_token_ids
 from lapla.vla.sequence import IGNORE, history_features, vqa_tokens
 
 COLUMNS = ["sample_id", "images", "ego_history", "history_valid", "ego_future", "future_valid", "command", "vqa",

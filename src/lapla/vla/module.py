@@ -334,7 +334,8 @@ def prepare_backbone(params, data_root: str, history_steps: int, future_steps: i
     ``<checkpoints>/backbone``, or the local checkpoint; both loaded by ``load_backbone``."""
     from lapla.io import atomic_directory
     from lapla.vla.backbone import SPEC, build_tiny, load_backbone, save_backbone
-    from lapla.vla.data import frame_images, read_rows
+    from lapla.vla.backbone import frame_images
+    from lapla.vla.data import read_rows
     from lapla.vla.sequence import COMMAND_TEXT, instruction_text
 
     spec = backbone_spec(params, dataset_digest)

@@ -314,13 +314,13 @@ def _agents_in_ego_frame(traffic: np.ndarray, origin: np.ndarray) -> np.ndarray:
 
 def _episode(job: tuple[int, str], params, layout: Layout, cameras: list[CameraSpec], num_scenarios: int):
     """One map seed -> (frames, trajectory row or None, counts); the env is made once per process."""
-    global _ENV, _RIG, _ENV_MAP
+    global _ENV, _RIG
     seed, split = job
-    if _ENV is not None and _ENV_MAP != map_of(params, seed):  # one engine per process: close it first
+    if _ENV is not None and _ENV.config["map"] != map_of(params, seed):  # one engine per process: close it first
         _close_env()
     if _ENV is None:
-        _ENV_MAP = map_of(params, seed)
-        _ENV, _RIG = make_env(params, num_scenarios=num_scenarios, map_config=_ENV_MAP), CameraRig(cameras)
+        _ENV = make_env(params, num_scenarios=num_scenarios, map_config=map_of(params, seed))
+        _RIG = CameraRig(cameras)
     counts: collections.Counter = collections.Counter()
     keys, polygons, facts = run_episode(_ENV, seed, params, _RIG, layout.dt)
     counts["episodes"] += 1
@@ -335,14 +335,14 @@ def _episode(job: tuple[int, str], params, layout: Layout, cameras: list[CameraS
     return frames, trajectory, counts
 
 
-_ENV = _RIG = _ENV_MAP = None
+_ENV = _RIG = None
 
 
 def _close_env() -> None:
-    global _ENV, _RIG, _ENV_MAP
+    global _ENV, _RIG
     if _ENV is not None:
         _ENV.close()
-    _ENV = _RIG = _ENV_MAP = None
+    _ENV = _RIG = None
 
 
 def collect(params, layout: Layout, cameras: list[CameraSpec], counts: collections.Counter,
