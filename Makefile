@@ -13,7 +13,7 @@ UI_PORT ?= 5000
 export OMP_NUM_THREADS ?= 1
 export MLFLOW_DISABLE_TELEMETRY := true
 
-.PHONY: install system-deps test-system-deps repro test ui exp lock clean-venv bench check-repro
+.PHONY: install system-deps test-system-deps repro test lint format ui exp lock clean-venv bench check-repro
 
 install: system-deps $(STAMP)
 
@@ -42,8 +42,18 @@ repro: install
 	$(VENV)/bin/lapla params check  # every section, before DVC touches an output
 	PATH=$(abspath $(VENV))/bin:$$PATH dvc repro
 
-test: install test-system-deps
+test: install test-system-deps lint
 	PATH=$(abspath $(VENV))/bin:$$PATH $(PY) -m pytest -q -n 2 --dist loadfile  # two workers, a test file each
+
+# ruff ([tool.ruff] in pyproject.toml): the formatting and the lint `make test` checks first.
+lint: install
+	$(VENV)/bin/ruff format --check --diff .
+	$(VENV)/bin/ruff check .
+
+# Apply ruff's formatting and its safe lint fixes (review the diff: `make lint` must pass after).
+format: install
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
 
 # Run the pipeline as a DVC experiment with a scale-up profile's overrides (validated first).
 exp: install

@@ -39,8 +39,9 @@ def town(extent: float, spacing: float = SPACING, half_width: float = HALF_WIDTH
     return roads, lines
 
 
-def scatter_vehicles(rng: np.random.Generator, n: int, extent: float, spacing: float = SPACING,
-                     half_width: float = HALF_WIDTH) -> np.ndarray:
+def scatter_vehicles(
+    rng: np.random.Generator, n: int, extent: float, spacing: float = SPACING, half_width: float = HALF_WIDTH
+) -> np.ndarray:
     """``n`` boxes (x, y, heading, length, width, height) in the lanes of the road grid."""
     k = rng.choice(np.arange(-extent, extent + 1e-9, spacing), n)
     along = rng.uniform(-extent, extent, n)
@@ -67,8 +68,14 @@ def scene(size: int, steps: int, vehicles: int = 400, extent: float = 300.0, see
     xs = np.linspace(-0.5 * extent, 0.5 * extent, steps)  # the ego drives along the road y = 0
     poses = [(x, -HALF_WIDTH / 2, rng.normal(0, 0.05)) for x in xs]
     dist = [np.hypot(boxes[:, 0] - p[0], boxes[:, 1] - p[1]) for p in poses]
-    return {"ground": ground, "rig": rig, "poses": poses, "boxes": [boxes[d > 5.0] for d in dist],
-            "in_range": [int(np.sum((d > 5.0) & (d <= rig.max_range))) for d in dist], "map_s": map_s}
+    return {
+        "ground": ground,
+        "rig": rig,
+        "poses": poses,
+        "boxes": [boxes[d > 5.0] for d in dist],
+        "in_range": [int(np.sum((d > 5.0) & (d <= rig.max_range))) for d in dist],
+        "map_s": map_s,
+    }
 
 
 def png_views(size: int, seed: int = 0) -> list[bytes]:
@@ -106,11 +113,21 @@ def run(opts: Options) -> dict:
     full = timed(lambda i: rig.render(ground, s["poses"][i], s["boxes"][i]))
     ground_only = timed(lambda i: rig.render(ground, s["poses"][i], empty))
     to_png = timed(lambda i: [encode_png(x) for x in rig.colorize(rig.render(ground, s["poses"][i], s["boxes"][i]))])
-    return {"benchmark": "camera_rig", "smoke": opts.smoke, "views": len(rig.cameras), "size": size, "steps": steps,
-            "ms_per_step": {"render": stats(full), "render_ground_only": stats(ground_only),
-                            "render_colorize_png": stats(to_png)},
-            "vehicles_in_range_p50": float(np.median(s["in_range"])), "map_raster_shape": list(ground.labels.shape),
-            "map_build_s": s["map_s"]}
+    return {
+        "benchmark": "camera_rig",
+        "smoke": opts.smoke,
+        "views": len(rig.cameras),
+        "size": size,
+        "steps": steps,
+        "ms_per_step": {
+            "render": stats(full),
+            "render_ground_only": stats(ground_only),
+            "render_colorize_png": stats(to_png),
+        },
+        "vehicles_in_range_p50": float(np.median(s["in_range"])),
+        "map_raster_shape": list(ground.labels.shape),
+        "map_build_s": s["map_s"],
+    }
 
 
 if __name__ == "__main__":

@@ -42,15 +42,25 @@ RUNNING = re.compile(r"Running stage '([^']+)'")
 def _env(repo: Path) -> dict:
     """The environment ``make repro`` gives DVC: the venv's bin first on PATH, one OpenMP thread."""
     venv_bin = str(Path(sys.executable).parent)
-    return {**os.environ, "PATH": f"{venv_bin}{os.pathsep}{os.environ.get('PATH', '')}",  # and the Makefile's exports:
-            "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),  # eval_open's numbers depend on torch's threads
-            "MLFLOW_DISABLE_TELEMETRY": "true", "PYTHONUNBUFFERED": "1"}
+    return {
+        **os.environ,
+        "PATH": f"{venv_bin}{os.pathsep}{os.environ.get('PATH', '')}",  # and the Makefile's exports:
+        "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),  # eval_open's numbers depend on torch's threads
+        "MLFLOW_DISABLE_TELEMETRY": "true",
+        "PYTHONUNBUFFERED": "1",
+    }
 
 
 def _dvc(repo: Path, *args: str, timeout: float = 600) -> tuple[float, subprocess.CompletedProcess]:
     start = time.perf_counter()
-    proc = subprocess.run([str(Path(sys.executable).parent / "dvc"), *args], cwd=repo, env=_env(repo),
-                          capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(
+        [str(Path(sys.executable).parent / "dvc"), *args],
+        cwd=repo,
+        env=_env(repo),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     return time.perf_counter() - start, proc
 
 
@@ -61,17 +71,24 @@ def noop(repo: Path, runs: int = 3) -> dict:
         return {"measured": False, "reason": _failure("dvc status", proc), "status_s": status_s}
     changed = sorted(json.loads(proc.stdout or "{}"))
     if changed:
-        return {"measured": False, "status_s": status_s, "out_of_date": changed,
-                "reason": f"{len(changed)} stage(s) out of date ({', '.join(changed[:4])}"
-                          f"{', ...' if len(changed) > 4 else ''}): a repro would compute"}
+        return {
+            "measured": False,
+            "status_s": status_s,
+            "out_of_date": changed,
+            "reason": f"{len(changed)} stage(s) out of date ({', '.join(changed[:4])}"
+            f"{', ...' if len(changed) > 4 else ''}): a repro would compute",
+        }
     times = []
     for _ in range(runs):
         seconds, proc = _dvc(repo, "repro")
         if proc.returncode != 0:
             return {"measured": False, "reason": _failure("dvc repro", proc), "status_s": status_s}
         if RUNNING.search(proc.stdout):  # something changed between status and repro: not a no-op
-            return {"measured": False, "status_s": status_s,
-                    "reason": f"dvc repro ran stages {RUNNING.findall(proc.stdout)} (inputs changed meanwhile)"}
+            return {
+                "measured": False,
+                "status_s": status_s,
+                "reason": f"dvc repro ran stages {RUNNING.findall(proc.stdout)} (inputs changed meanwhile)",
+            }
         times.append(seconds)
     return {"measured": True, "runs": runs, "s": stats(times), "status_s": status_s}
 
@@ -102,8 +119,8 @@ def _client(uri: str, repo: Path):
     from mlflow.tracking import MlflowClient
 
     prefix = "sqlite:///"
-    if uri.startswith(prefix) and not uri[len(prefix):].startswith("/"):
-        uri = prefix + str(repo / uri[len(prefix):])  # the local store is anchored at the project root
+    if uri.startswith(prefix) and not uri[len(prefix) :].startswith("/"):
+        uri = prefix + str(repo / uri[len(prefix) :])  # the local store is anchored at the project root
     return MlflowClient(tracking_uri=uri)
 
 
@@ -128,14 +145,23 @@ def recorded(repo: Path) -> dict:
         if run.end_time is None:
             rows[stage] = {"recorded": False, "reason": f"run {run.run_id} has not ended ({run.status})"}
             continue
-        rows[stage] = {"recorded": True, "seconds": (run.end_time - run.start_time) / 1e3, "status": run.status,
-                       "run_id": run.run_id, "start": _iso(run.start_time), "end": _iso(run.end_time)}
+        rows[stage] = {
+            "recorded": True,
+            "seconds": (run.end_time - run.start_time) / 1e3,
+            "status": run.status,
+            "run_id": run.run_id,
+            "start": _iso(run.start_time),
+            "end": _iso(run.end_time),
+        }
     done = [r for r in rows.values() if r.get("recorded")]
     summary = {"stages": len(rows), "recorded": len(done), "sum_s": sum(r["seconds"] for r in done)}
     if done:
         first, last = min(r["start"] for r in done), max(r["end"] for r in done)
-        summary.update(first_start=first, last_end=last,
-                       span_s=(dt.datetime.fromisoformat(last) - dt.datetime.fromisoformat(first)).total_seconds())
+        summary.update(
+            first_start=first,
+            last_end=last,
+            span_s=(dt.datetime.fromisoformat(last) - dt.datetime.fromisoformat(first)).total_seconds(),
+        )
         slowest = max((k for k, r in rows.items() if r.get("recorded")), key=lambda k: rows[k]["seconds"])
         summary["slowest"] = {"stage": slowest, "seconds": rows[slowest]["seconds"]}
     return {"stages": rows, "summary": summary}
@@ -150,8 +176,9 @@ def smoke_project(tmp: Path) -> Path:
     root = tmp / "project"
     root.mkdir()
     (root / "params.yaml").write_text("word: a\n")
-    (root / "dvc.yaml").write_text("stages:\n  make:\n    cmd: cp params.yaml a.txt\n    params: [word]\n"
-                                   "    outs: [a.txt]\n")
+    (root / "dvc.yaml").write_text(
+        "stages:\n  make:\n    cmd: cp params.yaml a.txt\n    params: [word]\n    outs: [a.txt]\n"
+    )
     seconds, proc = _dvc(root, "init", "--no-scm", "-q")
     if proc.returncode:
         raise RuntimeError(f"dvc init failed: {proc.stderr}")
@@ -163,18 +190,26 @@ def smoke_project(tmp: Path) -> Path:
 
 def cold(repo: Path, install: bool, workdir: str | None = None, keep: bool = False) -> dict:
     """A cold ``dvc repro`` (and optionally ``make install``) in a throwaway clone of HEAD."""
-    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True).stdout.strip()
+    head = subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True
+    ).stdout.strip()
     tmp = Path(tempfile.mkdtemp(prefix="lapla_cold_", dir=workdir))
     clone = tmp / "lapla"
     try:
         subprocess.run(["git", "clone", "--quiet", "--no-hardlinks", str(repo), str(clone)], check=True)
         env = _env(clone)
-        result = {"commit": head, "machine": machine(), "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-                  "install": install}
+        result = {
+            "commit": head,
+            "machine": machine(),
+            "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            "install": install,
+        }
         if install:
             log("cold: make install")
             start = time.perf_counter()
-            subprocess.run(["make", "install"], cwd=clone, check=True, env={k: v for k, v in env.items() if k != "VIRTUAL_ENV"})
+            subprocess.run(
+                ["make", "install"], cwd=clone, check=True, env={k: v for k, v in env.items() if k != "VIRTUAL_ENV"}
+            )
             result["install_s"] = time.perf_counter() - start
             env = {**env, "PATH": f"{clone / '.venv' / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}"}
             dvc = str(clone / ".venv" / "bin" / "dvc")
@@ -185,8 +220,9 @@ def cold(repo: Path, install: bool, workdir: str | None = None, keep: bool = Fal
         log("cold: dvc repro (minutes)")
         marks, lines = [], []
         start = time.perf_counter()
-        proc = subprocess.Popen([dvc, "repro"], cwd=clone, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                text=True, bufsize=1)
+        proc = subprocess.Popen(
+            [dvc, "repro"], cwd=clone, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
+        )
         for line in proc.stdout:
             now = time.perf_counter() - start
             lines.append(line.rstrip())
@@ -226,12 +262,19 @@ def run(opts: Options) -> dict:
         else:
             live = noop(repo)
             live["project"] = "this project"
-    return {"benchmark": "pipeline", "smoke": opts.smoke, "noop": live, "recorded": recorded(repo),
-            "cold": read_cold(repo)}
+    return {
+        "benchmark": "pipeline",
+        "smoke": opts.smoke,
+        "noop": live,
+        "recorded": recorded(repo),
+        "cold": read_cold(repo),
+    }
 
 
 def main() -> None:
-    parser = add_options(argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
+    parser = add_options(
+        argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    )
     parser.add_argument("--cold", action="store_true", help=f"run a cold repro in a throwaway clone, write {COLD_FILE}")
     parser.add_argument("--install", action="store_true", help="with --cold: time a fresh `make install` first")
     parser.add_argument("--keep", action="store_true", help="with --cold: keep the clone (its path is printed)")

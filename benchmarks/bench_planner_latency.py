@@ -23,8 +23,8 @@ shared), and
 ``ar_tokens/context`` (building the [V, A, N] embeddings: the frozen prior's history latents
 included) and ``ar_tokens/prefill`` (the backbone's pass over them), which split the AR time into
 context, prefill and the T-1 decoding steps; ``<lapla>/heads`` (the LaPla heads alone on the same
-query states: what Best-of-N adds is the difference between N and 1); the tiny configuration also times ar_tokens without the KV cache (T full
-passes: the ceiling of the ratio).
+query states: what Best-of-N adds is the difference between N and 1); the tiny configuration also
+times ar_tokens without the KV cache (T full passes: the ceiling of the ratio).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_planner_latency.py [--smoke]
 """
@@ -47,8 +47,16 @@ from common import Options, log, main_for, ratio, round_robin, stats  # noqa: E4
 MID = {"hidden_size": 768, "intermediate_size": 2048, "num_layers": 16, "num_heads": 12}
 MID_LONG_IMAGE = 80
 # The smoke run's backbone (the tests' tiny one).
-SMOKE = {"hidden_size": 32, "intermediate_size": 64, "num_layers": 2, "num_heads": 2, "text_vocab_size": 300,
-         "image_size": 16, "vq_codebook_size": 32, "vq_levels": 3}
+SMOKE = {
+    "hidden_size": 32,
+    "intermediate_size": 64,
+    "num_layers": 2,
+    "num_heads": 2,
+    "text_vocab_size": 300,
+    "image_size": 16,
+    "vq_codebook_size": 32,
+    "vq_levels": 3,
+}
 
 
 def synthetic_futures(n: int, f: int, dt: float, seed: int = 0) -> np.ndarray:
@@ -73,8 +81,12 @@ def settings(params_file: str, backbone: dict | None = None, smoke: bool = False
     layout = make_layout(validate_section("extract", raw["extract"]))
     prior = validate_section("prior", raw["prior"])
     vla = copy.deepcopy(raw["vla"])
-    vla["backbone"] = {**vla.get("backbone", {}), **(SMOKE if smoke else {}), **(backbone or {}),
-                       "vq_pretrain_steps": 0}
+    vla["backbone"] = {
+        **vla.get("backbone", {}),
+        **(SMOKE if smoke else {}),
+        **(backbone or {}),
+        "vq_pretrain_steps": 0,
+    }
     if smoke:
         vla["candidates"] = 4
     return layout, prior, validate_section("vla", vla)
@@ -88,9 +100,16 @@ def build_prior(tmp: Path, layout, pr) -> str:
     from lapla.prior.rvq_vae import PriorConfig, ResidualVQVAE
 
     torch.manual_seed(0)
-    cfg = PriorConfig(codebook_sizes=tuple(pr.codebook_sizes), history_window=pr.history_window,
-                      hidden_dim=pr.hidden_dim, latent_dim=pr.latent_dim, kmeans_init=False,
-                      history_steps=layout.history_steps, future_steps=layout.future_steps, dt=layout.dt)
+    cfg = PriorConfig(
+        codebook_sizes=tuple(pr.codebook_sizes),
+        history_window=pr.history_window,
+        hidden_dim=pr.hidden_dim,
+        latent_dim=pr.latent_dim,
+        kmeans_init=False,
+        history_steps=layout.history_steps,
+        future_steps=layout.future_steps,
+        dt=layout.dt,
+    )
     save_prior(ResidualVQVAE(cfg), tmp / "prior")
     export_frozen(tmp / "prior", tmp / "prior_frozen")
     return str(tmp / "prior_frozen")
@@ -117,9 +136,11 @@ def n_visual(params, layout) -> int:
 
 def variants(base) -> dict:
     """The compared planners' params: LaPla N = candidates, LaPla N = 1, ar_tokens."""
-    return {f"lapla_n{base.candidates}": base.model_copy(update={"variant": "M3"}),
-            "lapla_n1": base.model_copy(update={"variant": "M3", "deterministic": True}),
-            "ar_tokens": base.model_copy(update={"variant": "ar_tokens"})}
+    return {
+        f"lapla_n{base.candidates}": base.model_copy(update={"variant": "M3"}),
+        "lapla_n1": base.model_copy(update={"variant": "M3", "deterministic": True}),
+        "ar_tokens": base.model_copy(update={"variant": "ar_tokens"}),
+    }
 
 
 @functools.lru_cache(maxsize=4)
@@ -162,16 +183,22 @@ def export_planners(tmp: Path, params_file: str, smoke: bool = False, names=None
         if names is not None and name not in names:
             continue
         model = make_model(params, layout, backbone, tok, prior_path)
-        result = {"model": model, "backbone_spec": spec, "backbone_dir": tmp / "backbone", "prior_path": prior_path,
-                  "prior": load_frozen(prior_path), "config_hash": name, "counts": model.parameter_counts()}
+        result = {
+            "model": model,
+            "backbone_spec": spec,
+            "backbone_dir": tmp / "backbone",
+            "prior_path": prior_path,
+            "prior": load_frozen(prior_path),
+            "config_hash": name,
+            "counts": model.parameter_counts(),
+        }
         export_planner(result, params, layout, tmp / name)
         dirs[name] = tmp / name
         planners[name] = Planner.load(tmp / name)
     return {"dirs": dirs, "planners": planners, "layout": layout, "params": base}
 
 
-def memory_planners(tmp: Path, params_file: str, backbone: dict, smoke: bool = False, shared=None,
-                    skip=()) -> dict:
+def memory_planners(tmp: Path, params_file: str, backbone: dict, smoke: bool = False, shared=None, skip=()) -> dict:
     """Planners on a backbone built from config in code, in memory (no artifact). ``shared``: the
     (backbone, tokenizer) of an earlier call to reuse (the image size does not change the
     backbone's weights, only the number of visual tokens); ``skip``: variants left out."""
@@ -223,11 +250,16 @@ def time_config(built: dict, runs: int, warmup: int, plan_runs: int = 0, no_cach
     if lap_models:  # the heads alone (phi_fut, perturbations, prior decoder, selector) on the same query states
         m = next(iter(lap_models.values()))
         emb0, mask0 = m.prefix_embeddings(ref)
-        hq = m.text_model(inputs_embeds=emb0, attention_mask=mask0).last_hidden_state[
-            :, m.seq.query_start : m.seq.query_start + m.T].float()
+        hq = (
+            m.text_model(inputs_embeds=emb0, attention_mask=mask0)
+            .last_hidden_state[:, m.seq.query_start : m.seq.query_start + m.T]
+            .float()
+        )
         for k, lm in lap_models.items():
-            fns[f"{k}/heads"] = (lambda lm=lm: (lm.decode(hq), lm.phi_score(hq.mean(1)) if hasattr(lm, "phi_score")
-                                                else None))
+            fns[f"{k}/heads"] = lambda lm=lm: (
+                lm.decode(hq),
+                lm.phi_score(hq.mean(1)) if hasattr(lm, "phi_score") else None,
+            )
     fns["ar_tokens/context"] = lambda: ar.context(ref)
     fns["ar_tokens/prefill"] = lambda: ar.text_model(inputs_embeds=emb, attention_mask=mask, use_cache=True)
     if no_cache:
@@ -245,17 +277,31 @@ def time_config(built: dict, runs: int, warmup: int, plan_runs: int = 0, no_cach
             times["batch"] = round_robin({"batch": plan_fns["batch"]}, max(1, runs), 1)["batch"]
     timed = {k: stats(v) for k, v in times.items()}
     seq = ar.seq
-    counts = {"text_model": sum(p.numel() for n, p in ar.text_model.named_parameters()
-                                if "lora_" not in n and "new_rows" not in n),
-              "backbone": ar.parameter_counts()["backbone"]}
+    counts = {
+        "text_model": sum(
+            p.numel() for n, p in ar.text_model.named_parameters() if "lora_" not in n and "new_rows" not in n
+        ),
+        "backbone": ar.parameter_counts()["backbone"],
+    }
     n = built["params"].candidates
     lap, one = f"lapla_n{n}", "lapla_n1"
-    out = {"runs": runs, "plan_runs": plan_runs, "warmup": warmup, "planners": sorted(planners), "candidates": n,
-           "future_steps": layout.future_steps, "sequence_tokens": seq.prefix_length, "visual_tokens": seq.n_visual,
-           "context_tokens": seq.query_start, "parameters": counts,
-           "backbone": built["params"].backbone.model_dump(include={
-               "hidden_size", "intermediate_size", "num_layers", "num_heads", "image_size", "vq_levels"}),
-           "ms": timed, "ratios": {}}
+    out = {
+        "runs": runs,
+        "plan_runs": plan_runs,
+        "warmup": warmup,
+        "planners": sorted(planners),
+        "candidates": n,
+        "future_steps": layout.future_steps,
+        "sequence_tokens": seq.prefix_length,
+        "visual_tokens": seq.n_visual,
+        "context_tokens": seq.query_start,
+        "parameters": counts,
+        "backbone": built["params"].backbone.model_dump(
+            include={"hidden_size", "intermediate_size", "num_layers", "num_heads", "image_size", "vq_levels"}
+        ),
+        "ms": timed,
+        "ratios": {},
+    }
     r, ms = out["ratios"], timed
 
     def put(key, a, b, q):
@@ -273,8 +319,11 @@ def time_config(built: dict, runs: int, warmup: int, plan_runs: int = 0, no_cach
         extra = ms[f"{lap}/heads"]["p50"] - ms[f"{one}/heads"]["p50"]
         out["best_of_n_heads_ms"] = {"extra_p50": extra, "share_of_n1_model": extra / ms[f"{one}/model"]["p50"]}
     ctx, pre, arm = (ms[f"ar_tokens/{k}"]["p50"] for k in ("context", "prefill", "model"))
-    out["ar_split_ms"] = {"context_p50": ctx, "prefill_p50": pre,
-                          "per_decoding_step_p50": (arm - ctx - pre) / max(1, layout.future_steps - 1)}
+    out["ar_split_ms"] = {
+        "context_p50": ctx,
+        "prefill_p50": pre,
+        "per_decoding_step_p50": (arm - ctx - pre) / max(1, layout.future_steps - 1),
+    }
     return out
 
 
@@ -283,27 +332,31 @@ def run(opts: Options) -> dict:
 
     # tiny: model forwards 100 times, whole plans 30 times; mid-size: a forward takes seconds
     runs, plan_runs, warmup = (3, 2, 1) if opts.smoke else (100, 30, 5)
-    mid = {"mid_short": (2, ()), "mid_long": (2, ())} if opts.smoke else {
-        "mid_short": (4, ()), "mid_long": (4, ("lapla_n1",))}  # (runs, variants left out)
+    mid = (
+        {"mid_short": (2, ()), "mid_long": (2, ())}
+        if opts.smoke
+        else {"mid_short": (4, ()), "mid_long": (4, ("lapla_n1",))}
+    )  # (runs, variants left out)
     configs = {}
     with tempfile.TemporaryDirectory(prefix="bench_planner_", dir=opts.workdir) as d:
         tmp = Path(d)
         log("planner latency: tiny default")
         with torch.no_grad():
-            configs["tiny"] = time_config(export_planners(tmp / "tiny", opts.params, opts.smoke), runs, warmup,
-                                          plan_runs=plan_runs, no_cache=True)
+            configs["tiny"] = time_config(
+                export_planners(tmp / "tiny", opts.params, opts.smoke), runs, warmup, plan_runs=plan_runs, no_cache=True
+            )
         shared = None
         for name, extra in (("mid_short", {}), ("mid_long", {"image_size": 32 if opts.smoke else MID_LONG_IMAGE})):
             log(f"planner latency: {name}")
             n_runs, skip = mid[name]
-            built = memory_planners(tmp / name, opts.params, {**({} if opts.smoke else MID), **extra}, opts.smoke,
-                                    shared=shared, skip=skip)
+            built = memory_planners(
+                tmp / name, opts.params, {**({} if opts.smoke else MID), **extra}, opts.smoke, shared=shared, skip=skip
+            )
             shared = built.pop("backbone")
             with torch.no_grad():
                 configs[name] = time_config(built, n_runs, 1)
             del built
-    return {"benchmark": "planner_latency", "smoke": opts.smoke, "threads": torch.get_num_threads(),
-            "configs": configs}
+    return {"benchmark": "planner_latency", "smoke": opts.smoke, "threads": torch.get_num_threads(), "configs": configs}
 
 
 if __name__ == "__main__":

@@ -32,8 +32,9 @@ def rollout(layout, steps: int, seed: int = 0):
     from lapla.data.images import encode_png
 
     g = np.random.default_rng(seed)
-    pool = [encode_png(g.integers(0, 256, (layout.image_height, layout.image_width, 3), dtype=np.uint8))
-            for _ in range(8)]
+    pool = [
+        encode_png(g.integers(0, 256, (layout.image_height, layout.image_width, 3), dtype=np.uint8)) for _ in range(8)
+    ]
     out = []
     for k in range(steps):
         t = T0 + k * DT_US
@@ -95,9 +96,15 @@ def over_grpc(planner_path: str, layout, steps, warmup: int) -> dict:
     overhead = np.asarray(rtt_ms) - np.asarray(plan_ms)
     servicer = np.asarray(handler_ms) - np.asarray(plan_ms)
     transport = np.asarray(rtt_ms) - np.asarray(handler_ms)
-    return {"drive_rtt_ms": stats(rtt_ms), "server_plan_ms": stats(plan_ms), "overhead_ms": stats(overhead),
-            "servicer_ms": stats(servicer), "transport_ms": stats(transport),
-            "grpc_share": stats(share), "submit_step_ms": stats(submit_ms)}
+    return {
+        "drive_rtt_ms": stats(rtt_ms),
+        "server_plan_ms": stats(plan_ms),
+        "overhead_ms": stats(overhead),
+        "servicer_ms": stats(servicer),
+        "transport_ms": stats(transport),
+        "grpc_share": stats(share),
+        "submit_step_ms": stats(submit_ms),
+    }
 
 
 def main() -> None:
@@ -114,22 +121,42 @@ def main() -> None:
     local = in_process(planner, steps, args.warmup)
     remote = over_grpc(args.planner, planner.layout, steps, args.warmup)
     lay = planner.layout
-    print(f"planner {args.planner} ({planner.params.variant}, {local['candidates']} candidates, "
-          f"{len(lay.cameras)} cameras x {lay.history_frames + 1} frames of {lay.image_width}x{lay.image_height}), "
-          f"{args.runs} drive calls after {args.warmup} warm-up, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}")
+    print(
+        f"planner {args.planner} ({planner.params.variant}, {local['candidates']} candidates, "
+        f"{len(lay.cameras)} cameras x {lay.history_frames + 1} frames of {lay.image_width}x{lay.image_height}), "
+        f"{args.runs} drive calls after {args.warmup} warm-up, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}"
+    )
     print(f"{'':<34} {'p50':>8} {'p99':>8}  (ms)")
-    rows = [("in-process DriveSession.drive", local["drive_ms"]), ("in-process Planner.plan", local["plan_ms"]),
-            ("gRPC drive round trip", remote["drive_rtt_ms"]), ("server-side Planner.plan", remote["server_plan_ms"]),
-            ("gRPC overhead (round trip - plan)", remote["overhead_ms"]),
-            ("  servicer + session (excl. plan)", remote["servicer_ms"]),
-            ("  transport + (de)serialisation", remote["transport_ms"]),
-            ("submit images+pose+route per step", remote["submit_step_ms"])]
+    rows = [
+        ("in-process DriveSession.drive", local["drive_ms"]),
+        ("in-process Planner.plan", local["plan_ms"]),
+        ("gRPC drive round trip", remote["drive_rtt_ms"]),
+        ("server-side Planner.plan", remote["server_plan_ms"]),
+        ("gRPC overhead (round trip - plan)", remote["overhead_ms"]),
+        ("  servicer + session (excl. plan)", remote["servicer_ms"]),
+        ("  transport + (de)serialisation", remote["transport_ms"]),
+        ("submit images+pose+route per step", remote["submit_step_ms"]),
+    ]
     for name, s in rows:
         print(f"{name:<34} {s['p50']:8.2f} {s['p99']:8.2f}")
-    print(f"gRPC share of the drive round trip: p50 {remote['grpc_share']['p50']:.1%}, "
-          f"p99 {remote['grpc_share']['p99']:.1%}")
-    print(json.dumps({"benchmark": "serve_latency", "planner": args.planner, "variant": planner.params.variant,
-                      "runs": args.runs, "warmup": args.warmup, "in_process": local, "grpc": remote}, sort_keys=True))
+    print(
+        f"gRPC share of the drive round trip: p50 {remote['grpc_share']['p50']:.1%}, "
+        f"p99 {remote['grpc_share']['p99']:.1%}"
+    )
+    print(
+        json.dumps(
+            {
+                "benchmark": "serve_latency",
+                "planner": args.planner,
+                "variant": planner.params.variant,
+                "runs": args.runs,
+                "warmup": args.warmup,
+                "in_process": local,
+                "grpc": remote,
+            },
+            sort_keys=True,
+        )
+    )
 
 
 if __name__ == "__main__":

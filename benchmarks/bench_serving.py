@@ -73,16 +73,24 @@ def run(opts: Options) -> dict:
                 result = steps(planner, local, client, layout, views, runs, warmup)
                 client.close_session("bench")
     p, pc = result["ms"], result["per_call_ms"]
-    result.update({
-        "benchmark": "serving", "smoke": opts.smoke, "planner": name, "threads": threads,
-        "images_per_step": len(views), "image_bytes": [len(v) for v in views], "server_start_s": start_s,
-        "server": "in-process (smoke)" if opts.smoke else "lapla serve child process",
-        "overhead_ms": {
-            "grpc_step_minus_plan_p50": p["grpc_step"]["p50"] - p["plan"]["p50"],
-            "grpc_step_minus_server_plan_p50": pc["grpc_step_minus_server_plan"]["p50"],
-            "session_step_minus_plan_p50": pc["session_step_minus_plan"]["p50"],
-            "drive_rpc_minus_server_plan_p50": pc["drive_rpc_minus_server_plan"]["p50"],
-        }})
+    result.update(
+        {
+            "benchmark": "serving",
+            "smoke": opts.smoke,
+            "planner": name,
+            "threads": threads,
+            "images_per_step": len(views),
+            "image_bytes": [len(v) for v in views],
+            "server_start_s": start_s,
+            "server": "in-process (smoke)" if opts.smoke else "lapla serve child process",
+            "overhead_ms": {
+                "grpc_step_minus_plan_p50": p["grpc_step"]["p50"] - p["plan"]["p50"],
+                "grpc_step_minus_server_plan_p50": pc["grpc_step_minus_server_plan"]["p50"],
+                "session_step_minus_plan_p50": pc["session_step_minus_plan"]["p50"],
+                "drive_rpc_minus_server_plan_p50": pc["drive_rpc_minus_server_plan"]["p50"],
+            },
+        }
+    )
     return result
 
 
@@ -112,9 +120,17 @@ def steps(planner, local, client, layout, views, runs: int, warmup: int) -> dict
     hist[:, 0] = np.arange(-layout.history_steps, 1) * SPEED * layout.dt
     obs = {"images": views * (layout.history_frames + 1), "ego_history": hist, "command": "straight", "speed": SPEED}
     times = {"plan": [], "session_step": [], "grpc_step": []}
-    per_call = {"drive_rpc": [], "server_plan": [], "drive_rpc_minus_server_plan": [], "servicer_minus_plan": [],
-                "transport": [], "submits": [], "session_plan": [], "grpc_step_minus_server_plan": [],
-                "session_step_minus_plan": []}
+    per_call = {
+        "drive_rpc": [],
+        "server_plan": [],
+        "drive_rpc_minus_server_plan": [],
+        "servicer_minus_plan": [],
+        "transport": [],
+        "submits": [],
+        "session_plan": [],
+        "grpc_step_minus_server_plan": [],
+        "session_step_minus_plan": [],
+    }
     for i in range(warmup + runs):
         t = T0_US + i * DT_US
         pose = [(t, SPEED * (t - T0_US) / 1e6, 0.0, 0.0, 0.0)]
@@ -157,8 +173,12 @@ def steps(planner, local, client, layout, views, runs: int, warmup: int) -> dict
             per_call["grpc_step_minus_server_plan"].append((elapsed["grpc_step"] - r.plan_s) * 1e3)
             per_call["session_step_minus_plan"].append((elapsed["session_step"] - session_plan) * 1e3)
             per_call["session_plan"].append(session_plan * 1e3)
-    return {"runs": runs, "warmup": warmup, "ms": {k: stats(v) for k, v in times.items()},
-            "per_call_ms": {k: stats(v) for k, v in per_call.items()}}
+    return {
+        "runs": runs,
+        "warmup": warmup,
+        "ms": {k: stats(v) for k, v in times.items()},
+        "per_call_ms": {k: stats(v) for k, v in per_call.items()},
+    }
 
 
 if __name__ == "__main__":

@@ -73,12 +73,20 @@ def metadrive(opts: Options) -> dict:
                 vehicles.append(len(boxes))
     finally:
         env.close()
-    return {"map_blocks": md.map_blocks, "traffic_density": md.traffic_density, "chunk_steps": chunk,
-            "chunks": chunks, "reset_s": reset_s, "ground_map_s": map_s, "steps_per_s": stats(rates),
-            "sim_seconds_per_wall_second": float(np.median(rates)) * 0.1,
-            "rig_on_map_ms": {"render": stats(render_ms), "render_colorize_png": stats(png_ms)},
-            "views": len(rig.cameras), "size": [extract.layout.image_width, extract.layout.image_height],
-            "vehicles_in_range_p50": float(np.median(vehicles)) if vehicles else 0.0}
+    return {
+        "map_blocks": md.map_blocks,
+        "traffic_density": md.traffic_density,
+        "chunk_steps": chunk,
+        "chunks": chunks,
+        "reset_s": reset_s,
+        "ground_map_s": map_s,
+        "steps_per_s": stats(rates),
+        "sim_seconds_per_wall_second": float(np.median(rates)) * 0.1,
+        "rig_on_map_ms": {"render": stats(render_ms), "render_colorize_png": stats(png_ms)},
+        "views": len(rig.cameras),
+        "size": [extract.layout.image_width, extract.layout.image_height],
+        "vehicles_in_range_p50": float(np.median(vehicles)) if vehicles else 0.0,
+    }
 
 
 def closed_loop(repo: Path, params_file: str) -> dict:
@@ -96,15 +104,31 @@ def closed_loop(repo: Path, params_file: str) -> dict:
     root = repo / section.get("output", "reports/eval_closed") / "shards"
     files = sorted(root.glob("*/timing.json")) if root.is_dir() else []
     if not files:
-        return {"recorded": False, "reason": f"no eval_closed shard has run yet (no {root.relative_to(repo)}/*/timing.json)"}
+        return {
+            "recorded": False,
+            "reason": f"no eval_closed shard has run yet (no {root.relative_to(repo)}/*/timing.json)",
+        }
     rows: dict[str, dict] = {}
     for path in files:
         try:
             t = json.loads(path.read_text())
         except ValueError:
             continue
-        r = rows.setdefault(t["row"], {"shards": 0, "scenarios": 0, "wall_s": 0.0, "sim_s": 0.0, "render_s": 0.0,
-                                       "replan_s": 0.0, "plan_s": 0.0, "server_start_s": 0.0, "drives": 0, "ended": ""})
+        r = rows.setdefault(
+            t["row"],
+            {
+                "shards": 0,
+                "scenarios": 0,
+                "wall_s": 0.0,
+                "sim_s": 0.0,
+                "render_s": 0.0,
+                "replan_s": 0.0,
+                "plan_s": 0.0,
+                "server_start_s": 0.0,
+                "drives": 0,
+                "ended": "",
+            },
+        )
         r["shards"] += 1
         r["scenarios"] += len(t.get("scenarios", []))
         for key in ("wall_s", "sim_s", "render_s", "server_start_s"):
@@ -123,8 +147,12 @@ def closed_loop(repo: Path, params_file: str) -> dict:
 
 def run(opts: Options) -> dict:
     log("simulator: MetaDrive")
-    return {"benchmark": "simulator", "smoke": opts.smoke, "metadrive": metadrive(opts),
-            "closed_loop": closed_loop(Path(opts.repo), opts.params)}
+    return {
+        "benchmark": "simulator",
+        "smoke": opts.smoke,
+        "metadrive": metadrive(opts),
+        "closed_loop": closed_loop(Path(opts.repo), opts.params),
+    }
 
 
 if __name__ == "__main__":

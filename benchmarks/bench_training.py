@@ -58,12 +58,21 @@ def synthetic_rows(layout, n: int, seed: int = 0) -> list[dict]:
         agents[:, 3:5] = (4.5, 1.9)
         agents[:, 7] = 0  # vehicles
         command = int(g.integers(0, 3))
-        rows.append({"sample_id": f"synthetic/{i:04d}", "images": views[i % 4] * (layout.history_frames + 1),
-                     "ego_history": hist.ravel().tolist(), "history_valid": [True] * p,
-                     "ego_future": fut.ravel().tolist(), "future_valid": [True] * f, "command": command,
-                     "vqa": [{"question": q, "answer": a} for q, a in templated_vqa(agents, command, speed)],
-                     "speed": speed, "route": np.c_[5.0 * np.arange(1, 13), np.zeros(12)].ravel().tolist(),
-                     "route_valid": True})
+        rows.append(
+            {
+                "sample_id": f"synthetic/{i:04d}",
+                "images": views[i % 4] * (layout.history_frames + 1),
+                "ego_history": hist.ravel().tolist(),
+                "history_valid": [True] * p,
+                "ego_future": fut.ravel().tolist(),
+                "future_valid": [True] * f,
+                "command": command,
+                "vqa": [{"question": q, "answer": a} for q, a in templated_vqa(agents, command, speed)],
+                "speed": speed,
+                "route": np.c_[5.0 * np.arange(1, 13), np.zeros(12)].ravel().tolist(),
+                "route_valid": True,
+            }
+        )
     return rows
 
 
@@ -213,29 +222,56 @@ def run(opts: Options) -> dict:
             loss.backward()
             opt.step()
 
-        threads = thread_check({"prior_step": (prior_step(pr, layout, opts.seed), pr.train.threads),
-                                "vla_step": (vla_step, t.threads)}, opts.threads, 1 if opts.smoke else 10)
+        threads = thread_check(
+            {"prior_step": (prior_step(pr, layout, opts.seed), pr.train.threads), "vla_step": (vla_step, t.threads)},
+            opts.threads,
+            1 if opts.smoke else 10,
+        )
 
         log("training: Lightning fit")  # the same module, trained on (its weights do not change the timing)
         clock = batch_clock()
-        trainer = L.Trainer(max_steps=fit_steps, accelerator="cpu", devices=1, logger=False, callbacks=[clock],
-                            deterministic=t.deterministic, limit_val_batches=0, num_sanity_val_steps=0,
-                            enable_model_summary=False, enable_progress_bar=False, enable_checkpointing=False,
-                            default_root_dir=d)
+        trainer = L.Trainer(
+            max_steps=fit_steps,
+            accelerator="cpu",
+            devices=1,
+            logger=False,
+            callbacks=[clock],
+            deterministic=t.deterministic,
+            limit_val_batches=0,
+            num_sanity_val_steps=0,
+            enable_model_summary=False,
+            enable_progress_bar=False,
+            enable_checkpointing=False,
+            default_root_dir=d,
+        )
         trainer.fit(module, datamodule=VLADataModule(train_enc, val_enc, tok, params, opts.seed))
         fit_ms = (np.diff(clock.ends) * 1e3).tolist()[warmup:]
 
     b = t.batch_size
     loader, step, fit = stats(loader_ms), stats(step_ms), stats(fit_ms)
-    rate = {"loader": b / loader["p50"] * 1e3, "step": b / step["p50"] * 1e3, "fit": b / fit["p50"] * 1e3,
-            "encode_frames": len(train_rows) / encode_s}
-    return {"benchmark": "training", "smoke": opts.smoke, "threads": torch.get_num_threads(), "data": source,
-            "batch_size": b, "num_workers": t.num_workers, "variant": params.variant,
-            "candidates": params.num_candidates, "visual_tokens": int(train_enc.visual_ids.shape[1]),
-            "parameters": model.parameter_counts(), "ms_per_batch": {"loader": loader, "step": step, "fit": fit},
-            "samples_per_s": rate, "loader_over_step": rate["loader"] / rate["step"],
-            "runs": {"loader": len(loader_ms), "step": len(step_ms), "fit": len(fit_ms), "warmup": warmup},
-            "thread_check": threads}
+    rate = {
+        "loader": b / loader["p50"] * 1e3,
+        "step": b / step["p50"] * 1e3,
+        "fit": b / fit["p50"] * 1e3,
+        "encode_frames": len(train_rows) / encode_s,
+    }
+    return {
+        "benchmark": "training",
+        "smoke": opts.smoke,
+        "threads": torch.get_num_threads(),
+        "data": source,
+        "batch_size": b,
+        "num_workers": t.num_workers,
+        "variant": params.variant,
+        "candidates": params.num_candidates,
+        "visual_tokens": int(train_enc.visual_ids.shape[1]),
+        "parameters": model.parameter_counts(),
+        "ms_per_batch": {"loader": loader, "step": step, "fit": fit},
+        "samples_per_s": rate,
+        "loader_over_step": rate["loader"] / rate["step"],
+        "runs": {"loader": len(loader_ms), "step": len(step_ms), "fit": len(fit_ms), "warmup": warmup},
+        "thread_check": threads,
+    }
 
 
 if __name__ == "__main__":

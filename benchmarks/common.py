@@ -92,6 +92,7 @@ def set_threads(threads: int) -> None:
 
 # ---------------------------------------------------------------------- the machine
 
+
 def cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -118,10 +119,18 @@ def machine() -> dict:
                 mem = round(int(line.split()[1]) / 2**20, 1)
     except OSError:
         pass
-    return {"cpu": cpu_model(), "logical_cores": os.cpu_count(), "usable_cores": usable,
-            "torch_threads": torch.get_num_threads(), "torch": torch.__version__, "python": platform.python_version(),
-            "platform": platform.platform(terse=True), "memory_gib": mem, "load_average": load_average(),
-            "omp_num_threads": os.environ.get("OMP_NUM_THREADS")}
+    return {
+        "cpu": cpu_model(),
+        "logical_cores": os.cpu_count(),
+        "usable_cores": usable,
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(terse=True),
+        "memory_gib": mem,
+        "load_average": load_average(),
+        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+    }
 
 
 def load_average() -> list[float]:
@@ -133,13 +142,20 @@ def load_average() -> list[float]:
 
 # ---------------------------------------------------------------------- timing
 
+
 def stats(values) -> dict:
     """p50 / p99 / mean / min / max of a list of numbers, and how many there were."""
     a = np.asarray(list(values), np.float64)
     if a.size == 0:
         return {"n": 0, "p50": None, "p99": None, "mean": None, "min": None, "max": None}
-    return {"n": int(a.size), "p50": float(np.median(a)), "p99": float(np.percentile(a, 99)),
-            "mean": float(a.mean()), "min": float(a.min()), "max": float(a.max())}
+    return {
+        "n": int(a.size),
+        "p50": float(np.median(a)),
+        "p99": float(np.percentile(a, 99)),
+        "mean": float(a.mean()),
+        "min": float(a.min()),
+        "max": float(a.max()),
+    }
 
 
 def round_robin(fns: dict[str, Callable[[], object]], runs: int, warmup: int) -> dict[str, list[float]]:

@@ -30,8 +30,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import report  # noqa: E402
 from common import REPO, _json_default, add_options, load_average, log, machine, options, set_threads  # noqa: E402
 
-BENCHMARKS = {"camera_rig": "bench_camera_rig", "simulator": "bench_simulator", "pipeline": "bench_pipeline",
-              "training": "bench_training", "serving": "bench_serving", "planner_latency": "bench_planner_latency"}
+BENCHMARKS = {
+    "camera_rig": "bench_camera_rig",
+    "simulator": "bench_simulator",
+    "pipeline": "bench_pipeline",
+    "training": "bench_training",
+    "serving": "bench_serving",
+    "planner_latency": "bench_planner_latency",
+}
 
 
 def write_json(path: Path, data: dict) -> None:
@@ -42,7 +48,9 @@ def write_json(path: Path, data: dict) -> None:
 
 
 def main(argv=None) -> int:
-    parser = add_options(argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
+    parser = add_options(
+        argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    )
     parser.add_argument("--only", default="", help=f"comma-separated subset of {','.join(BENCHMARKS)}")
     parser.add_argument("--out", default=str(REPO / "reports" / "bench"), help="output directory")
     parser.add_argument("--readme", action="store_true", help="also update the README's benchmark table")
@@ -67,8 +75,13 @@ def main(argv=None) -> int:
             traceback.print_exc()
             result = {"benchmark": name, "error": f"{type(e).__name__}: {e}"}
             failed.append(name)
-        result["run"] = {"seconds": time.perf_counter() - t0, "load_average_before": load_before,
-                         "load_average_after": load_average(), "date": date, "options": opts.to_dict()}
+        result["run"] = {
+            "seconds": time.perf_counter() - t0,
+            "load_average_before": load_before,
+            "load_average_after": load_average(),
+            "date": date,
+            "options": opts.to_dict(),
+        }
         results[name] = result
         write_json(out / f"{name}.json", {**result, "machine": about})
         log(f"bench: {name} done in {result['run']['seconds']:.0f} s")
@@ -82,8 +95,15 @@ def main(argv=None) -> int:
                 reused[name] = old["run"]["date"]
                 results[name] = old
     results = {k: results[k] for k in BENCHMARKS if k in results}
-    summary = {"date": date, "machine": about, "smoke": opts.smoke, "seconds": time.perf_counter() - start,
-               "benchmarks": names, "reused": reused, "results": results}
+    summary = {
+        "date": date,
+        "machine": about,
+        "smoke": opts.smoke,
+        "seconds": time.perf_counter() - start,
+        "benchmarks": names,
+        "reused": reused,
+        "results": results,
+    }
     summary["goals"] = report.goals(results, date)
     write_json(out / "summary.json", summary)
     text = report.table(summary)

@@ -18,8 +18,9 @@ def check(target: str, timeout_s: float) -> tuple[bool, str]:
 
     with grpc.insecure_channel(target) as channel:
         try:
-            resp = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=""),
-                                                             timeout=timeout_s)
+            resp = health_pb2_grpc.HealthStub(channel).Check(
+                health_pb2.HealthCheckRequest(service=""), timeout=timeout_s
+            )
         except grpc.RpcError as e:
             return False, f"{target}: {e.code().name}: {e.details()}"
     status = health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)

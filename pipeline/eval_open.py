@@ -31,8 +31,13 @@ def main() -> int:
     out = Path(params.output)
     with stage_run("eval_open", base, {"extract.output": extract.output, "eval_open": params.model_dump()}):
         result = run_open.run(params, extract.output, base.seed)
-        metrics = {"samples": result["samples"], "source": result["source"], "planner": result["planner"],
-                   "by_command": result["by_command"], "rows": {}}
+        metrics = {
+            "samples": result["samples"],
+            "source": result["source"],
+            "planner": result["planner"],
+            "by_command": result["by_command"],
+            "rows": {},
+        }
         planner_row = f"LaPla {result['planner']['variant']} (N=1 plan)" if result["planner"] else None
         for label, r in result["rows"]:
             metrics["rows"][label] = r

@@ -40,8 +40,11 @@ def main() -> int:
     except extract.ExtractError as e:  # the run is marked FAILED; the previous dataset is untouched
         print(f"extract: {e}", file=sys.stderr)
         return 1
-    print(f"extract: {result['frames/total']} frames ({result['frames/train']} train, {result['frames/val']} val), "
-          f"{result['rejected/total']} rejected, {result['dataset_bytes'] / 1e6:.1f} MB, digest {result['dataset_digest'][:12]}")
+    print(
+        f"extract: {result['frames/total']} frames ({result['frames/train']} train, {result['frames/val']} val), "
+        f"{result['rejected/total']} rejected, {result['dataset_bytes'] / 1e6:.1f} MB, "
+        f"digest {result['dataset_digest'][:12]}"
+    )
     return 0
 
 

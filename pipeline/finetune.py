@@ -26,8 +26,12 @@ def variant_params(params, variant: str | None):
         return params, "finetune"
     from lapla.config import validate_section
 
-    raw = {**params.model_dump(), "variant": variant, "checkpoints": f"{params.checkpoints}_{variant}",
-           "output": f"{params.output}_{variant}"}
+    raw = {
+        **params.model_dump(),
+        "variant": variant,
+        "checkpoints": f"{params.checkpoints}_{variant}",
+        "output": f"{params.output}_{variant}",
+    }
     return validate_section("vla", raw), f"finetune_{variant}"
 
 
@@ -63,8 +67,11 @@ def main(argv: list[str] | None = None) -> int:
     lay = extract.layout
     for key in ("history_frames", "history_steps", "future_steps", "dt"):
         if getattr(layout, key) != getattr(lay, key):
-            print(f"finetune: {params.data} has {key} = {getattr(layout, key)}, extract.layout.{key} = "
-                  f"{getattr(lay, key)}: re-run extract", file=sys.stderr)
+            print(
+                f"finetune: {params.data} has {key} = {getattr(layout, key)}, extract.layout.{key} = "
+                f"{getattr(lay, key)}: re-run extract",
+                file=sys.stderr,
+            )
             return 2
     reports = Path(base.reports_dir) / stage
     seed = base.seed if params.seed is None else params.seed  # vla.seed: seeds of one setting (dvc exp run -S)
@@ -76,8 +83,16 @@ def main(argv: list[str] | None = None) -> int:
         logger = MLFlowLogger(run_id=run_id, tracking_uri=tracking_uri(base.tracking_uri)) if run_id else None
         fit_vla(params, layout, freeze.output, seed, logger=logger, accelerator=device)
         return 0
-    with stage_run(stage, base, {"base": base.model_dump(), "extract.layout": lay.model_dump(),
-                                 "freeze.output": freeze.output, "vla": params.model_dump()}) as run:
+    with stage_run(
+        stage,
+        base,
+        {
+            "base": base.model_dump(),
+            "extract.layout": lay.model_dump(),
+            "freeze.output": freeze.output,
+            "vla": params.model_dump(),
+        },
+    ) as run:
         broadcast_object(run.info.run_id)
         logger = lightning_logger(run)  # async + buffered: a tracking outage never stops training
         result = fit_vla(params, layout, freeze.output, seed, logger=logger, accelerator=device)
@@ -85,17 +100,32 @@ def main(argv: list[str] | None = None) -> int:
         mlflow.log_params({f"vla.parameters.{k}": v for k, v in counts.items()})
         if result["checkpoint_rejected"]:  # a last.ckpt that did not load safely was set aside
             mlflow.set_tag("lapla.checkpoint.rejected", result["checkpoint_rejected"])
-        metrics = {**camera_check(result, params, layout), "trainable_parameters": counts["trainable"],
-                   "backbone_parameters": counts["backbone"], "train_seconds": result["train_seconds"],
-                   "backbone_seconds": result["backbone_seconds"], "global_step": result["global_step"],
-                   "resumed": result["resumed"], "world_size": result["world_size"]}
+        metrics = {
+            **camera_check(result, params, layout),
+            "trainable_parameters": counts["trainable"],
+            "backbone_parameters": counts["backbone"],
+            "train_seconds": result["train_seconds"],
+            "backbone_seconds": result["backbone_seconds"],
+            "global_step": result["global_step"],
+            "resumed": result["resumed"],
+            "world_size": result["world_size"],
+        }
         if params.variant == "ar_tokens":  # what each candidate action vocabulary costs by itself
             from lapla.vla.ar_tokens import fit_vocabulary, vocabulary_ade
 
             for corpus in ("prior", "frames"):
-                book = (result["model"].codebook.numpy() if corpus == params.kdisk_corpus else
-                        fit_vocabulary(result["train_enc"], params.kdisk_size, seed, corpus,
-                                       str(Path(params.data) / "trajectories"), layout))
+                book = (
+                    result["model"].codebook.numpy()
+                    if corpus == params.kdisk_corpus
+                    else fit_vocabulary(
+                        result["train_enc"],
+                        params.kdisk_size,
+                        seed,
+                        corpus,
+                        str(Path(params.data) / "trajectories"),
+                        layout,
+                    )
+                )
                 metrics[f"vocabulary/{corpus}/ade_val_m"] = vocabulary_ade(book, result["val_enc"])
         export_planner(result, params, layout, params.output, metrics)
         metrics["planner_mb"] = sum(p.stat().st_size for p in Path(params.output).rglob("*") if p.is_file()) / 2**20
@@ -106,9 +136,11 @@ def main(argv: list[str] | None = None) -> int:
             json.dump(metrics, f, indent=2, sort_keys=True)
         mlflow.log_artifact(str(reports / "metrics.json"))
         mlflow.log_artifact(str(Path(params.output) / "config.json"), "planner")
-    print(f"finetune: {params.variant}: val L2 1s/2s/3s {metrics['val/l2_1s']:.3f}/{metrics['val/l2_2s']:.3f}/"
-          f"{metrics['val/l2_3s']:.3f} m (cameras blanked: {metrics['val_blank/l2_avg']:.3f} avg), "
-          f"{counts['trainable']:,} trained of {counts['backbone']:,}, {metrics['stage_seconds']:.0f} s")
+    print(
+        f"finetune: {params.variant}: val L2 1s/2s/3s {metrics['val/l2_1s']:.3f}/{metrics['val/l2_2s']:.3f}/"
+        f"{metrics['val/l2_3s']:.3f} m (cameras blanked: {metrics['val_blank/l2_avg']:.3f} avg), "
+        f"{counts['trainable']:,} trained of {counts['backbone']:,}, {metrics['stage_seconds']:.0f} s"
+    )
     return 0
 
 

@@ -29,18 +29,30 @@ def main() -> int:
             manifest = export_frozen(prior.output, params.output)
             frozen = load_frozen(params.output)  # the loader later stages use must accept it
             mlflow.log_artifacts(params.output, artifact_path="prior")
-            version = register_artifact(params.registered_model, "prior", manifest["artifact_sha256"], params.alias,
-                                        tags={"parameters": str(manifest["parameters"])})
-            info = {"artifact_sha256": manifest["artifact_sha256"], "parameters": manifest["parameters"],
-                    "trainable_parameters": sum(p.requires_grad for p in frozen.parameters()),
-                    "registered_model": params.registered_model, "version": int(version.version), "alias": params.alias}
+            version = register_artifact(
+                params.registered_model,
+                "prior",
+                manifest["artifact_sha256"],
+                params.alias,
+                tags={"parameters": str(manifest["parameters"])},
+            )
+            info = {
+                "artifact_sha256": manifest["artifact_sha256"],
+                "parameters": manifest["parameters"],
+                "trainable_parameters": sum(p.requires_grad for p in frozen.parameters()),
+                "registered_model": params.registered_model,
+                "version": int(version.version),
+                "alias": params.alias,
+            }
             mlflow.set_tag("lapla.prior_sha256", manifest["artifact_sha256"])
             with atomic_file(Path(base.reports_dir) / "freeze" / "metrics.json") as f:
                 json.dump(info, f, indent=2, sort_keys=True)
     except PriorArtifactError as e:
         print(f"freeze: {e}", file=sys.stderr)
         return 1
-    print(f"freeze: {params.registered_model} v{info['version']} @{params.alias}, sha256 {info['artifact_sha256'][:12]}")
+    print(
+        f"freeze: {params.registered_model} v{info['version']} @{params.alias}, sha256 {info['artifact_sha256'][:12]}"
+    )
     return 0
 
 

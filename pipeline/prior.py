@@ -26,11 +26,15 @@ def main() -> int:
 
     lay = extract.layout
     reports = Path(base.reports_dir) / "prior"
-    with stage_run("prior", base, {"base": base.model_dump(), "extract.layout": lay.model_dump(),
-                                   "prior": params.model_dump()}) as run:
-        corpus = train.load_corpus(params.corpus, lay.history_steps, lay.future_steps, lay.dt,
-                                   params.train.val_windows, base.seed)
-        mlflow.log_params({"prior.corpus.train_windows": len(corpus.train), "prior.corpus.val_windows": len(corpus.val)})
+    with stage_run(
+        "prior", base, {"base": base.model_dump(), "extract.layout": lay.model_dump(), "prior": params.model_dump()}
+    ) as run:
+        corpus = train.load_corpus(
+            params.corpus, lay.history_steps, lay.future_steps, lay.dt, params.train.val_windows, base.seed
+        )
+        mlflow.log_params(
+            {"prior.corpus.train_windows": len(corpus.train), "prior.corpus.val_windows": len(corpus.val)}
+        )
         config = train.prior_config(params, lay.history_steps, lay.future_steps, lay.dt)
         logger = lightning_logger(run)  # async + buffered: a tracking outage never stops training
         module, final = train.fit_prior(config, corpus, params.train, base.seed, logger=logger)
@@ -44,9 +48,11 @@ def main() -> int:
             writer.writerows(module.history)
         for name in ("metrics.json", "curve.csv"):
             mlflow.log_artifact(str(reports / name))
-    print(f"prior: val ADE {final['ade']:.4f} m, FDE {final['fde']:.4f} m, "
-          f"usage {[round(final[f'usage_l{i}'], 1) for i in range(len(config.codebook_sizes))]} %, "
-          f"{final['train_seconds']:.0f} s")
+    print(
+        f"prior: val ADE {final['ade']:.4f} m, FDE {final['fde']:.4f} m, "
+        f"usage {[round(final[f'usage_l{i}'], 1) for i in range(len(config.codebook_sizes))]} %, "
+        f"{final['train_seconds']:.0f} s"
+    )
     return 0
 
 

@@ -31,20 +31,38 @@ def main() -> int:
         return 1
     candidate = json.loads(path.read_text())
     if candidate.get("registered_model") != params.registered_model:
-        print(f"promote: {path} registered {candidate.get('registered_model')!r}, promote.registered_model is "
-              f"{params.registered_model!r}", file=sys.stderr)
+        print(
+            f"promote: {path} registered {candidate.get('registered_model')!r}, promote.registered_model is "
+            f"{params.registered_model!r}",
+            file=sys.stderr,
+        )
         return 2
     try:
         with stage_run("promote", base, {"promote": params.model_dump()}):
-            decision = promote(MlflowClient(), params.registered_model, params.gates, version=candidate["version"],
-                               candidate_alias=params.candidate_alias, champion_alias=params.champion_alias,
-                               dry_run=params.dry_run, decision_path=params.decision)
-            mlflow.log_metrics({"promote/promoted": float(decision["promoted"]),
-                                "promote/candidate_version": float(decision["version"]),
-                                "promote/champion_version": float(decision["champion_after"] or 0)})
-            mlflow.set_tags({"lapla.promotion.decision": decision["decision"],
-                             "lapla.promotion.version": str(decision["version"]),
-                             "lapla.promotion.reasons": "; ".join(decision["reasons"])})
+            decision = promote(
+                MlflowClient(),
+                params.registered_model,
+                params.gates,
+                version=candidate["version"],
+                candidate_alias=params.candidate_alias,
+                champion_alias=params.champion_alias,
+                dry_run=params.dry_run,
+                decision_path=params.decision,
+            )
+            mlflow.log_metrics(
+                {
+                    "promote/promoted": float(decision["promoted"]),
+                    "promote/candidate_version": float(decision["version"]),
+                    "promote/champion_version": float(decision["champion_after"] or 0),
+                }
+            )
+            mlflow.set_tags(
+                {
+                    "lapla.promotion.decision": decision["decision"],
+                    "lapla.promotion.version": str(decision["version"]),
+                    "lapla.promotion.reasons": "; ".join(decision["reasons"]),
+                }
+            )
             mlflow.log_artifact(params.decision)
     except PromotionError as e:
         print(f"promote: {e}", file=sys.stderr)

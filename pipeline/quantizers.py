@@ -34,21 +34,35 @@ def fit(method: str, size_index: int, base, extract, prior, params) -> tuple[dic
     lay = extract.layout
     sizes = [params.flat_sizes[size_index]] if method in ("kdisk", "vq") else list(params.residual_sizes[size_index])
     spiral = torch.as_tensor(spiral_trajectory(steps=params.spiral_steps, dt=lay.dt), dtype=torch.float32)
-    corpus = train.load_corpus(prior.corpus, lay.history_steps, lay.future_steps, lay.dt, prior.train.val_windows,
-                               base.seed)
+    corpus = train.load_corpus(
+        prior.corpus, lay.history_steps, lay.future_steps, lay.dt, prior.train.val_windows, base.seed
+    )
     if method == "kdisk":
-        codebook, metrics = train.fit_kdisk_baseline(sizes[0], corpus, lay.history_steps, base.seed, params.kdisk_samples)
+        codebook, metrics = train.fit_kdisk_baseline(
+            sizes[0], corpus, lay.history_steps, base.seed, params.kdisk_samples
+        )
         recon = train.reconstruct_poses_kdisk(codebook, spiral.numpy())
     else:
-        config = train.prior_config(prior, lay.history_steps, lay.future_steps, lay.dt, codebook_sizes=tuple(sizes),
-                                    history_window=prior.history_window if method == "resvq_hist" else 1)
+        config = train.prior_config(
+            prior,
+            lay.history_steps,
+            lay.future_steps,
+            lay.dt,
+            codebook_sizes=tuple(sizes),
+            history_window=prior.history_window if method == "resvq_hist" else 1,
+        )
         schedule = prior.train.model_copy(update={"steps": params.steps, "val_every": params.steps})
         module, metrics = train.fit_prior(config, corpus, schedule, base.seed)
         recon = train.reconstruct_poses(module.model, spiral).numpy()
     metrics["usage"] = sum(metrics[f"usage_l{i}"] for i in range(len(sizes))) / len(sizes)
     seconds = metrics.pop("train_seconds")  # run history stays in the MLflow run: same inputs, same result.json
-    result = {"method": method, "size_index": size_index, "codebook_sizes": sizes, "metrics": metrics,
-              "spiral": {"truth": spiral[:, :2].tolist(), "reconstruction": recon.tolist()}}
+    result = {
+        "method": method,
+        "size_index": size_index,
+        "codebook_sizes": sizes,
+        "metrics": metrics,
+        "spiral": {"truth": spiral[:, :2].tolist(), "reconstruction": recon.tolist()},
+    }
     return result, metrics, seconds
 
 
@@ -74,8 +88,9 @@ def main() -> int:
 
     out = Path(base.reports_dir) / "quantizers"
     jobs = [(method, size, base, extract, prior, params) for method, size in ITEMS]
-    with stage_run("quantizers", base, {"quantizers": params.model_dump(), "prior": prior.model_dump()},
-                   record_dir=out):
+    with stage_run(
+        "quantizers", base, {"quantizers": params.model_dump(), "prior": prior.model_dump()}, record_dir=out
+    ):
         with atomic_directory(out) as tmp:
             if params.workers > 1:
                 with mp.get_context("spawn").Pool(min(params.workers, len(jobs)), initializer=_worker_init) as pool:
@@ -86,13 +101,19 @@ def main() -> int:
                 name = f"{method}-{size}"
                 with mlflow.start_run(run_name=f"quantizers@{name}", nested=True):
                     mlflow.set_tag("lapla.quantizer", name)
-                    mlflow.log_params({"method": method, "size_index": size, "codebook_sizes": result["codebook_sizes"]})
-                    mlflow.log_metrics({f"quantizer/{k}": float(v) for k, v in metrics.items()}
-                                       | {"quantizer/train_seconds": seconds})
+                    mlflow.log_params(
+                        {"method": method, "size_index": size, "codebook_sizes": result["codebook_sizes"]}
+                    )
+                    mlflow.log_metrics(
+                        {f"quantizer/{k}": float(v) for k, v in metrics.items()} | {"quantizer/train_seconds": seconds}
+                    )
                 (tmp / name).mkdir()
                 (tmp / name / "result.json").write_text(json.dumps(result, indent=1))
-                print(f"quantizer {name} {result['codebook_sizes']}: ADE {metrics['ade']:.4f} m, FDE {metrics['fde']:.4f} m, "
-                      f"usage {metrics['usage']:.1f} %, {seconds:.0f} s")
+                print(
+                    f"quantizer {name} {result['codebook_sizes']}: ADE {metrics['ade']:.4f} m, "
+                    f"FDE {metrics['fde']:.4f} m, "
+                    f"usage {metrics['usage']:.1f} %, {seconds:.0f} s"
+                )
     return 0
 
 

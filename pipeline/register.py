@@ -39,14 +39,26 @@ def main() -> int:
                 lineage["lapla.pipeline_run_id"] = parent
             md5 = tags.get(f"dvc.deps.{params.planner}")
             if md5:  # the run that wrote this artifact (its dvc.outs tag holds the same md5)
-                producer = client.search_runs([run.info.experiment_id], max_results=1, order_by=["start_time DESC"],
-                                              filter_string=f"tags.`dvc.outs.{params.planner}` = '{md5}'")
+                producer = client.search_runs(
+                    [run.info.experiment_id],
+                    max_results=1,
+                    order_by=["start_time DESC"],
+                    filter_string=f"tags.`dvc.outs.{params.planner}` = '{md5}'",
+                )
                 if producer:
                     lineage["lapla.producer_run_id"] = producer[0].info.run_id
-            info = register_planner(params.planner, params.eval_open, params.eval_closed, params.registered_model,
-                                    params.alias, lineage=lineage, dvc_md5=md5)
-            mlflow.set_tags({"lapla.registered_model": info["registered_model"],
-                             "lapla.registered_version": str(info["version"])})
+            info = register_planner(
+                params.planner,
+                params.eval_open,
+                params.eval_closed,
+                params.registered_model,
+                params.alias,
+                lineage=lineage,
+                dvc_md5=md5,
+            )
+            mlflow.set_tags(
+                {"lapla.registered_model": info["registered_model"], "lapla.registered_version": str(info["version"])}
+            )
             if parent and info["metrics"]:  # the headline numbers on the pipeline run too, for the compare view
                 import time
 
@@ -59,9 +71,11 @@ def main() -> int:
         print(f"register: {e}", file=sys.stderr)
         return 1
     missing = [k for k, v in info["evaluations"].items() if v == "missing"]
-    print(f"register: {info['registered_model']} v{info['version']} @{info['alias']}"
-          f"{' (existing version)' if info['reused'] else ''}, artifact {info['artifact_digest'][:12]}"
-          + (f"; missing evaluations: {', '.join(missing)} (the promotion gate will refuse it)" if missing else ""))
+    print(
+        f"register: {info['registered_model']} v{info['version']} @{info['alias']}"
+        f"{' (existing version)' if info['reused'] else ''}, artifact {info['artifact_digest'][:12]}"
+        + (f"; missing evaluations: {', '.join(missing)} (the promotion gate will refuse it)" if missing else "")
+    )
     return 0
 
 

@@ -36,8 +36,11 @@ def flatten(diff: dict) -> dict[str, dict]:
     """``dvc metrics diff --json`` ({"diff": {file: {key: {"old", "new", ...}}}} or, in older
     DVC releases, without the "diff" level) -> {"file:key": {"old", "new"}}."""
     files = diff.get("diff", diff)
-    return {f"{path}:{key}": {"old": v.get("old"), "new": v.get("new")}
-            for path, metrics in files.items() for key, v in (metrics or {}).items()}
+    return {
+        f"{path}:{key}": {"old": v.get("old"), "new": v.get("new")}
+        for path, metrics in files.items()
+        for key, v in (metrics or {}).items()
+    }
 
 
 def rule_for(name: str, tolerance: dict) -> dict | None:
@@ -89,7 +92,10 @@ def compare(clone: Path, tolerance_file: Path) -> int:
         width = max(len(m["metric"]) for m in moved)
         for m in moved:
             tol = "must be equal" if m["tolerance"] is None else f"tolerance {m['tolerance']:.3g}"
-            print(f"  {m['metric']:<{width}}  committed {m['committed']!r:>22}  reproduced {m['reproduced']!r:>22}  ({tol})")
+            print(
+                f"  {m['metric']:<{width}}  committed {m['committed']!r:>22}  "
+                f"reproduced {m['reproduced']!r:>22}  ({tol})"
+            )
         return 1
     print(f"check-repro: all {compared} compared metrics within tolerance ({tolerance_file})")
     return 0
@@ -97,14 +103,19 @@ def compare(clone: Path, tolerance_file: Path) -> int:
 
 def reproduce(clone: Path) -> None:
     venv_bin = Path(sys.executable).parent  # this checkout's venv: the same pinned set
-    status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, capture_output=True,
-                            text=True, check=True).stdout
+    status = subprocess.run(
+        ["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, capture_output=True, text=True, check=True
+    ).stdout
     if status.strip():
         print("check-repro: this checkout has uncommitted changes; the clone reproduces the committed HEAD")
     subprocess.run(["git", "clone", "--quiet", "--no-hardlinks", str(REPO), str(clone)], check=True)
     env = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_TRACKING", "DVC_"))}
-    env.update(PATH=f"{venv_bin}{os.pathsep}{env.get('PATH', '')}", PYTHONPATH=str(clone / "src"),
-               OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true")
+    env.update(
+        PATH=f"{venv_bin}{os.pathsep}{env.get('PATH', '')}",
+        PYTHONPATH=str(clone / "src"),
+        OMP_NUM_THREADS="1",
+        MLFLOW_DISABLE_TELEMETRY="true",
+    )
     start = time.perf_counter()
     subprocess.run([str(venv_bin / "lapla"), "params", "check"], cwd=clone, env=env, check=True)
     subprocess.run(["dvc", "repro"], cwd=clone, env=env, check=True)

@@ -34,14 +34,41 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 PRESETS = {  # Emu3 text-model shapes (a Llama-style decoder)
-    "tiny": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2, "num_attention_heads": 4,
-             "num_key_value_heads": 2, "vocab_size": 512, "seq": 64, "batch": 2},
-    "mid": {"hidden_size": 2048, "intermediate_size": 5632, "num_hidden_layers": 24, "num_attention_heads": 16,
-            "num_key_value_heads": 4, "vocab_size": 32768, "seq": 2048, "batch": 4},
+    "tiny": {
+        "hidden_size": 64,
+        "intermediate_size": 128,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 4,
+        "num_key_value_heads": 2,
+        "vocab_size": 512,
+        "seq": 64,
+        "batch": 2,
+    },
+    "mid": {
+        "hidden_size": 2048,
+        "intermediate_size": 5632,
+        "num_hidden_layers": 24,
+        "num_attention_heads": 16,
+        "num_key_value_heads": 4,
+        "vocab_size": 32768,
+        "seq": 2048,
+        "batch": 4,
+    },
 }
-PEAK_BF16_TFLOPS = {"H200": 989.0, "H100 SXM": 989.0, "H100 80GB HBM3": 989.0, "H100 NVL": 835.0,
-                    "H100 PCIe": 756.0, "H100": 756.0, "A100": 312.0, "L40S": 362.0, "L4": 121.0,
-                    "RTX 4090": 165.0, "B200": 2250.0, "A10": 125.0}
+PEAK_BF16_TFLOPS = {
+    "H200": 989.0,
+    "H100 SXM": 989.0,
+    "H100 80GB HBM3": 989.0,
+    "H100 NVL": 835.0,
+    "H100 PCIe": 756.0,
+    "H100": 756.0,
+    "A100": 312.0,
+    "L40S": 362.0,
+    "L4": 121.0,
+    "RTX 4090": 165.0,
+    "B200": 2250.0,
+    "A10": 125.0,
+}
 
 
 def peak_tflops(device_name: str) -> float | None:
@@ -77,8 +104,9 @@ def finetune(out: Path, device: str, steps: int = 6) -> dict:
     factory = FrameFactory()
     data = write_dataset(out / "data", factory, n_train=16, n_val=4)
     prior = write_prior(out)
-    params = vla_params(out, data, strategy="deepspeed", zero_stage=2,
-                        train={"steps": steps, "batch_size": 4, "precision": "bf16-true"})
+    params = vla_params(
+        out, data, strategy="deepspeed", zero_stage=2, train={"steps": steps, "batch_size": 4, "precision": "bf16-true"}
+    )
 
     class Probe(L.Callback):
         losses: list[float] = []
@@ -95,15 +123,27 @@ def finetune(out: Path, device: str, steps: int = 6) -> dict:
     seconds = time.perf_counter() - t0
     engine = Probe.engine
     check = camera_check(result, params, factory.layout)  # the stage's evaluation after training
-    report = {"device": device, "device_name": torch.cuda.get_device_name() if device == "cuda" else "cpu",
-              "strategy": Probe.strategy,
-              "zero_stage": engine.zero_optimization_stage(), "bf16": bool(engine.bfloat16_enabled()),
-              "global_step": result["global_step"], "losses": Probe.losses, "seconds": seconds,
-              "peak_memory_mb": torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None,
-              "val": {k: v for k, v in result["callback_metrics"].items() if k.startswith("val/")},
-              "camera_check": check, "model_dtype_after": str(next(result["model"].parameters()).dtype)}
-    ok = (report["global_step"] == steps and report["zero_stage"] == 2 and len(Probe.losses) == steps
-          and report["bf16"] and all(math.isfinite(x) for x in [*Probe.losses, *check.values()]))
+    report = {
+        "device": device,
+        "device_name": torch.cuda.get_device_name() if device == "cuda" else "cpu",
+        "strategy": Probe.strategy,
+        "zero_stage": engine.zero_optimization_stage(),
+        "bf16": bool(engine.bfloat16_enabled()),
+        "global_step": result["global_step"],
+        "losses": Probe.losses,
+        "seconds": seconds,
+        "peak_memory_mb": torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None,
+        "val": {k: v for k, v in result["callback_metrics"].items() if k.startswith("val/")},
+        "camera_check": check,
+        "model_dtype_after": str(next(result["model"].parameters()).dtype),
+    }
+    ok = (
+        report["global_step"] == steps
+        and report["zero_stage"] == 2
+        and len(Probe.losses) == steps
+        and report["bf16"]
+        and all(math.isfinite(x) for x in [*Probe.losses, *check.values()])
+    )
     report["ok"] = ok
     return report
 
@@ -114,8 +154,14 @@ def text_config(preset: dict):
 
     shape = {k: v for k, v in preset.items() if k not in ("seq", "batch")}
     v = shape["vocab_size"]  # Emu3's default special ids lie beyond a small vocabulary
-    return Emu3TextConfig(**shape, max_position_embeddings=max(4096, preset["seq"]), attention_dropout=0.0,
-                          pad_token_id=v - 1, bos_token_id=v - 2, eos_token_id=v - 3)
+    return Emu3TextConfig(
+        **shape,
+        max_position_embeddings=max(4096, preset["seq"]),
+        attention_dropout=0.0,
+        pad_token_id=v - 1,
+        bos_token_id=v - 2,
+        eos_token_id=v - 3,
+    )
 
 
 def build_lm(preset: dict, device: str, dtype):
@@ -175,14 +221,24 @@ def throughput(out: Path, device: str, preset_name: str, steps: int, warmup: int
     tokens_s = b * s * steps / seconds
     name = torch.cuda.get_device_name() if device == "cuda" else "cpu"
     peak = peak_tflops(name) if device == "cuda" else None
-    return {"device": device, "device_name": name, "preset": preset_name, "shape": preset,
-            "parameters_frozen": sum(p.numel() for n_, p in model.named_parameters() if "lora_" not in n_),
-            "parameters_trained": sum(p.numel() for p in trainable), "steps": steps, "seconds": seconds,
-            "tokens_per_s": tokens_s, "model_flops_per_token": per_token,
-            "achieved_tflops": tokens_s * per_token / 1e12, "peak_tflops": peak,
-            "mfu": tokens_s * per_token / (peak * 1e12) if peak else None,
-            "peak_memory_mb": torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None,
-            "loss_first_last": [losses[0], losses[-1]], "ok": all(math.isfinite(x) for x in losses)}
+    return {
+        "device": device,
+        "device_name": name,
+        "preset": preset_name,
+        "shape": preset,
+        "parameters_frozen": sum(p.numel() for n_, p in model.named_parameters() if "lora_" not in n_),
+        "parameters_trained": sum(p.numel() for p in trainable),
+        "steps": steps,
+        "seconds": seconds,
+        "tokens_per_s": tokens_s,
+        "model_flops_per_token": per_token,
+        "achieved_tflops": tokens_s * per_token / 1e12,
+        "peak_tflops": peak,
+        "mfu": tokens_s * per_token / (peak * 1e12) if peak else None,
+        "peak_memory_mb": torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None,
+        "loss_first_last": [losses[0], losses[-1]],
+        "ok": all(math.isfinite(x) for x in losses),
+    }
 
 
 def plan() -> dict:
@@ -201,10 +257,13 @@ def plan() -> dict:
         model = Emu3ForCausalLM(text_config(mid))
     total = sum(p.numel() for p in model.parameters())
     n = matmul_parameters(model)
-    return {"finetune_strategy": type(strategy).__name__, "zero_stage": strategy.config["zero_optimization"]["stage"],
-            "mid_parameters": total, "mid_flops_per_token": model_flops_per_token(
-                n, mid["num_hidden_layers"], mid["seq"], mid["hidden_size"]),
-            "peak_tflops_h100_sxm": peak_tflops("NVIDIA H100 80GB HBM3")}
+    return {
+        "finetune_strategy": type(strategy).__name__,
+        "zero_stage": strategy.config["zero_optimization"]["stage"],
+        "mid_parameters": total,
+        "mid_flops_per_token": model_flops_per_token(n, mid["num_hidden_layers"], mid["seq"], mid["hidden_size"]),
+        "peak_tflops_h100_sxm": peak_tflops("NVIDIA H100 80GB HBM3"),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:

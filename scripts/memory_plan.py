@@ -38,8 +38,15 @@ GiB = 2**30
 OVERHEAD_GIB = 3.0
 # Emu3-8B (BAAI Emu3-Gen / Emu3-Chat config.json): a Llama-style decoder with GQA, and the Emu3 VQ
 # image tokenizer at transformers' defaults (codebook 32768, 8x spatial downsampling).
-EMU3_8B_TEXT = {"vocab_size": 184622, "hidden_size": 4096, "intermediate_size": 14336, "num_hidden_layers": 32,
-                "num_attention_heads": 32, "num_key_value_heads": 8, "max_position_embeddings": 9216}
+EMU3_8B_TEXT = {
+    "vocab_size": 184622,
+    "hidden_size": 4096,
+    "intermediate_size": 14336,
+    "num_hidden_layers": 32,
+    "num_attention_heads": 32,
+    "num_key_value_heads": 8,
+    "max_position_embeddings": 9216,
+}
 VISUAL_TOKEN_OFFSET, EOL_ID = 151854, 151851  # Emu3's vocabulary map (only its size matters here)
 
 
@@ -59,8 +66,7 @@ def emu3_config(path: str | None):
     vq = Emu3VQVAEConfig()
     vocab = {f"<|visual token {i:06d}|>": VISUAL_TOKEN_OFFSET + i for i in range(vq.codebook_size)}
     vocab["<|extra_200|>"] = EOL_ID
-    cfg = Emu3Config(text_config=Emu3TextConfig(**EMU3_8B_TEXT).to_dict(), vq_config=vq.to_dict(),
-                     vocabulary_map=vocab)
+    cfg = Emu3Config(text_config=Emu3TextConfig(**EMU3_8B_TEXT).to_dict(), vq_config=vq.to_dict(), vocabulary_map=vocab)
     return cfg, "Emu3-8B's published architecture"
 
 
@@ -76,9 +82,10 @@ def count(cfg, vla, prior_latent: int, future_steps: int) -> dict:
         d = cfg.text_config.hidden_size
         wide = d * vla.hidden_mult
         n = vla.num_candidates
-        heads = {"queries": future_steps * d,
-                 "phi_hist": sum(p.numel() for p in MLP(prior_latent if vla.variant != "M1" else 3, wide,
-                                                         d).parameters())}
+        heads = {
+            "queries": future_steps * d,
+            "phi_hist": sum(p.numel() for p in MLP(prior_latent if vla.variant != "M1" else 3, wide, d).parameters()),
+        }
         if vla.variant == "M1":
             heads["head"] = sum(p.numel() for p in MLP(d, wide, 3).parameters())
         else:
@@ -88,12 +95,21 @@ def count(cfg, vla, prior_latent: int, future_steps: int) -> dict:
                 heads["phi_score"] = sum(p.numel() for p in MLP(d, wide, n).parameters())
     total = sum(p.numel() for p in model.parameters())
     largest = max(sum(p.numel() for p in m.parameters(recurse=False)) for m in model.modules())
-    lora = sum(vla.lora.r * (m.in_features + m.out_features) for name, m in model.named_modules()
-               if re.fullmatch(vla.lora.target_modules, name))
+    lora = sum(
+        vla.lora.r * (m.in_features + m.out_features)
+        for name, m in model.named_modules()
+        if re.fullmatch(vla.lora.target_modules, name)
+    )
     if not lora:
         raise SystemExit(f"vla.lora.target_modules = {vla.lora.target_modules!r} matches no module of the backbone")
-    return {"backbone": total, "largest_layer": largest, "lora": lora, "heads": sum(heads.values()),
-            "heads_detail": heads, "trainable": lora + sum(heads.values())}
+    return {
+        "backbone": total,
+        "largest_layer": largest,
+        "lora": lora,
+        "heads": sum(heads.values()),
+        "heads_detail": heads,
+        "trainable": lora + sum(heads.values()),
+    }
 
 
 def sequence(cfg, vla, layout: dict, n_cameras: int, backbone_path: str | None) -> dict:
@@ -112,8 +128,13 @@ def sequence(cfg, vla, layout: dict, n_cameras: int, backbone_path: str | None) 
         instr, how = max(len(tok(t)["input_ids"]) for t in texts), "the checkpoint's tokenizer"
     else:
         instr, how = max(math.ceil(len(t) / 4) for t in texts), "estimated at 4 characters a token"
-    parts = {"visual": visual, "history": layout["history_steps"], "instruction": instr,
-             "queries": layout["future_steps"], "vqa": vla.vqa_max_tokens}
+    parts = {
+        "visual": visual,
+        "history": layout["history_steps"],
+        "instruction": instr,
+        "queries": layout["future_steps"],
+        "vqa": vla.vqa_max_tokens,
+    }
     return {"parts": parts, "length": sum(parts.values()), "rows": r, "instruction_count": how}
 
 
@@ -127,8 +148,9 @@ def activation_bytes_per_token(cfg, checkpointing: bool) -> float:
     return layers * per_layer
 
 
-def plan(cfg, counts: dict, seq: dict, micro_batch: int, gpus_per_node: int, nodes: int, stage: int,
-         checkpointing: bool) -> dict:
+def plan(
+    cfg, counts: dict, seq: dict, micro_batch: int, gpus_per_node: int, nodes: int, stage: int, checkpointing: bool
+) -> dict:
     from deepspeed.runtime.zero.stage3 import estimate_zero3_model_states_mem_needs
     from deepspeed.runtime.zero.stage_1_and_2 import estimate_zero2_model_states_mem_needs
 
@@ -138,14 +160,23 @@ def plan(cfg, counts: dict, seq: dict, micro_batch: int, gpus_per_node: int, nod
         _, trained = estimate_zero2_model_states_mem_needs(train, gpus_per_node, nodes, cpu_offload=False)
         weights = 2 * frozen
     else:
-        _, trained, _ = estimate_zero3_model_states_mem_needs(train, counts["largest_layer"], gpus_per_node, nodes,
-                                                              cpu_offload=False, cpu_offload_params=False)
+        _, trained, _ = estimate_zero3_model_states_mem_needs(
+            train, counts["largest_layer"], gpus_per_node, nodes, cpu_offload=False, cpu_offload_params=False
+        )
         weights = 2 * frozen / world
     acts = micro_batch * seq["length"] * activation_bytes_per_token(cfg, checkpointing)
     logits = micro_batch * seq["parts"]["vqa"] * cfg.text_config.vocab_size * 10
     total = weights + trained + acts + logits + OVERHEAD_GIB * GiB
-    return {"stage": stage, "checkpointing": checkpointing, "micro_batch": micro_batch, "frozen_weights": weights,
-            "trained_states": trained, "activations": acts, "logits": logits, "total": total}
+    return {
+        "stage": stage,
+        "checkpointing": checkpointing,
+        "micro_batch": micro_batch,
+        "frozen_weights": weights,
+        "trained_states": trained,
+        "activations": acts,
+        "logits": logits,
+        "total": total,
+    }
 
 
 def load(params_path: str, profile_path: str | None):
@@ -171,8 +202,17 @@ def report(params_path: str, profile_path: str | None, budget_gib: float, markdo
     rows = [plan(cfg, counts, seq, b, gpus, nodes, s, c) for s in (2, 3) for c in (False, True)]
     sweep = [plan(cfg, counts, seq, mb, gpus, nodes, vla.zero_stage, False) for mb in (1, 2, 4, 8)]
     if not markdown:
-        return json.dumps({"source": source, "counts": counts, "sequence": seq, "budget_gib": budget_gib,
-                           "plans": rows, "micro_batch_sweep": sweep}, indent=2)
+        return json.dumps(
+            {
+                "source": source,
+                "counts": counts,
+                "sequence": seq,
+                "budget_gib": budget_gib,
+                "plans": rows,
+                "micro_batch_sweep": sweep,
+            },
+            indent=2,
+        )
     g = lambda x: f"{x / GiB:.1f}"  # noqa: E731
     lines = [
         f"Profile `{profile_path or params_path}`: backbone from {source}; {gpus} devices x {nodes} node(s); "
@@ -184,7 +224,8 @@ def report(params_path: str, profile_path: str | None, budget_gib: float, markdo
         f"{counts['trainable']:,} = LoRA {counts['lora']:,} + heads {counts['heads']:,} "
         f"({', '.join(f'{k} {v:,}' for k, v in counts['heads_detail'].items())}).",
         "",
-        f"Sequence: {seq['length']:,} tokens = " + " + ".join(f"{k} {v:,}" for k, v in seq["parts"].items())
+        f"Sequence: {seq['length']:,} tokens = "
+        + " + ".join(f"{k} {v:,}" for k, v in seq["parts"].items())
         + f" (instruction {seq['instruction_count']}).",
         "",
         "| ZeRO | activation checkpointing | frozen weights | trained states (DeepSpeed) | activations | "
@@ -192,14 +233,23 @@ def report(params_path: str, profile_path: str | None, budget_gib: float, markdo
         "|---|---|---|---|---|---|---|---|",
     ]
     for p in rows:
-        lines.append(f"| {p['stage']} | {'yes' if p['checkpointing'] else 'no'} | {g(p['frozen_weights'])} | "
-                     f"{g(p['trained_states'])} | {g(p['activations'])} | {g(p['logits'])} | **{g(p['total'])}** | "
-                     f"{'yes' if p['total'] <= budget_gib * GiB else 'no'} |")
-    lines += ["", f"Micro-batch sweep (ZeRO-{vla.zero_stage}, no activation checkpointing):", "",
-              "| micro-batch | activations | total (GiB) | fits |", "|---|---|---|---|"]
+        lines.append(
+            f"| {p['stage']} | {'yes' if p['checkpointing'] else 'no'} | {g(p['frozen_weights'])} | "
+            f"{g(p['trained_states'])} | {g(p['activations'])} | {g(p['logits'])} | **{g(p['total'])}** | "
+            f"{'yes' if p['total'] <= budget_gib * GiB else 'no'} |"
+        )
+    lines += [
+        "",
+        f"Micro-batch sweep (ZeRO-{vla.zero_stage}, no activation checkpointing):",
+        "",
+        "| micro-batch | activations | total (GiB) | fits |",
+        "|---|---|---|---|",
+    ]
     for p in sweep:
-        lines.append(f"| {p['micro_batch']} | {g(p['activations'])} | {g(p['total'])} | "
-                     f"{'yes' if p['total'] <= budget_gib * GiB else 'no'} |")
+        lines.append(
+            f"| {p['micro_batch']} | {g(p['activations'])} | {g(p['total'])} | "
+            f"{'yes' if p['total'] <= budget_gib * GiB else 'no'} |"
+        )
     return "\n".join(lines) + "\n"
 
 

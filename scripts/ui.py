@@ -36,11 +36,17 @@ REPO = Path(__file__).resolve().parents[1]
 # The runs table's headline columns, in MLflow's column keys (``<type>.`<name>```). The commit is
 # the "Version" attribute column: the UI shows no tag column for ``mlflow.*`` tags, and reads
 # ``mlflow.source.git.commit`` into that column.
-HEADLINE_METRICS = ("closed_loop/success_rate", "closed_loop/fault_collision_rate", "closed_loop/offroad_rate",
-                    "closed_loop/route_completion", "open_loop/uniad/l2_3s")
+HEADLINE_METRICS = (
+    "closed_loop/success_rate",
+    "closed_loop/fault_collision_rate",
+    "closed_loop/offroad_rate",
+    "closed_loop/route_completion",
+    "open_loop/uniad/l2_3s",
+)
 HEADLINE_PARAMS = ("vla.variant", "vla.seed")
-HEADLINE_COLUMNS = (["attributes.`Version`"] + [f"metrics.`{m}`" for m in HEADLINE_METRICS]
-                    + [f"params.`{p}`" for p in HEADLINE_PARAMS])
+HEADLINE_COLUMNS = (
+    ["attributes.`Version`"] + [f"metrics.`{m}`" for m in HEADLINE_METRICS] + [f"params.`{p}`" for p in HEADLINE_PARAMS]
+)
 VIEW_KEY = "lapla-headline"
 VIEW_TAG = f"mlflow.sharedViewState.{VIEW_KEY}"  # the tag prefix MLflow 3.18's runs page reads saved views from
 VIEW_NAME = "lapla headline"
@@ -77,8 +83,9 @@ def write_headline_view(store: Path, experiment_id: str) -> None:
     if current and json.loads(current).get("state") == state:
         return
     now = int(time.time() * 1000)
-    client.set_experiment_tag(experiment_id, VIEW_TAG, json.dumps(
-        {"name": VIEW_NAME, "createdAt": now, "updatedAt": now, "state": state}))
+    client.set_experiment_tag(
+        experiment_id, VIEW_TAG, json.dumps({"name": VIEW_NAME, "createdAt": now, "updatedAt": now, "state": state})
+    )
 
 
 def runs_url(base_url: str, experiment_id: str) -> str:
@@ -89,15 +96,33 @@ def runs_url(base_url: str, experiment_id: str) -> str:
 def start_server(store: Path, host: str, port: int, log=None) -> subprocess.Popen:
     """``mlflow server`` on the store (artifacts beside it in ``mlartifacts/``), in a process group
     of its own; ``log``: a file for its output (default: this terminal)."""
-    cmd = [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", f"sqlite:///{store}",
-           "--artifacts-destination", str(store.parent / "mlartifacts"), "--host", host, "--port", str(port),
-           "--workers", "1"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "mlflow",
+        "server",
+        "--backend-store-uri",
+        f"sqlite:///{store}",
+        "--artifacts-destination",
+        str(store.parent / "mlartifacts"),
+        "--host",
+        host,
+        "--port",
+        str(port),
+        "--workers",
+        "1",
+    ]
     # no job runner: its eight Huey consumer processes serve GenAI jobs (judges, prompt optimisation), not the
     # runs table, the compare view or the registry
-    env = {**os.environ, "MLFLOW_DISABLE_TELEMETRY": "true", "DO_NOT_TRACK": "true",
-           "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
-    return subprocess.Popen(cmd, cwd=store.parent, env=env, stdout=log, stderr=subprocess.STDOUT if log else None,
-                            start_new_session=True)
+    env = {
+        **os.environ,
+        "MLFLOW_DISABLE_TELEMETRY": "true",
+        "DO_NOT_TRACK": "true",
+        "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false",
+    }
+    return subprocess.Popen(
+        cmd, cwd=store.parent, env=env, stdout=log, stderr=subprocess.STDOUT if log else None, start_new_session=True
+    )
 
 
 def wait_until_up(proc: subprocess.Popen, base_url: str, timeout: float = 120.0) -> None:

@@ -18,8 +18,12 @@ import shlex
 import subprocess
 import sys
 
-OPTIONS = {"index-url": "--index-url", "extra-index-url": "--extra-index-url", "find-links": "--find-links",
-           "trusted-host": "--allow-insecure-host"}
+OPTIONS = {
+    "index-url": "--index-url",
+    "extra-index-url": "--extra-index-url",
+    "find-links": "--find-links",
+    "trusted-host": "--allow-insecure-host",
+}
 
 
 def pip_config(python: str) -> dict[str, str]:

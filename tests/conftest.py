@@ -17,8 +17,14 @@ PARAMS_PATH = REPO / "params.yaml"
 
 # The shrink every end-to-end test runs on: two tiny maps (one train, one val), a short corpus.
 # one process: the stage tests need no worker pool (test_extract's metadrive_run keeps two, the default)
-TINY_METADRIVE = {"train_maps": 1, "val_maps": 1, "episode_seconds": 8, "map_blocks": 2, "recovery_share": 0.0,
-                  "workers": 1}
+TINY_METADRIVE = {
+    "train_maps": 1,
+    "val_maps": 1,
+    "episode_seconds": 8,
+    "map_blocks": 2,
+    "recovery_share": 0.0,
+    "workers": 1,
+}
 TINY_BICYCLE = {"trajectories": 50}
 
 
@@ -79,6 +85,7 @@ def _quiet_env(monkeypatch):
 
 # ---------------------------------------------------------------- synthetic frames
 
+
 def _png(rng, h=16, w=16) -> bytes:
     from lapla.data.images import encode_png
 
@@ -92,9 +99,16 @@ class FrameFactory:
     def __init__(self, layout=None):
         from lapla.data.schema import Layout
 
-        self.layout = layout or Layout(cameras=("CAM_A", "CAM_B"), history_frames=1, history_steps=4,
-                                       future_steps=6, dt=0.5, image_width=16, image_height=16,
-                                       rig={"note": "synthetic"})
+        self.layout = layout or Layout(
+            cameras=("CAM_A", "CAM_B"),
+            history_frames=1,
+            history_steps=4,
+            future_steps=6,
+            dt=0.5,
+            image_width=16,
+            image_height=16,
+            rig={"note": "synthetic"},
+        )
         self.rng = np.random.default_rng(1234)
         self._image_pool = [_png(self.rng) for _ in range(8)]
 
@@ -172,8 +186,13 @@ def git(cwd, *args) -> str:
     """Run git in ``cwd`` with a fixed identity; returns stdout."""
     import subprocess
 
-    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@example.com",
-           "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@example.com"}
+    env = {
+        **os.environ,
+        "GIT_AUTHOR_NAME": "t",
+        "GIT_AUTHOR_EMAIL": "t@example.com",
+        "GIT_COMMITTER_NAME": "t",
+        "GIT_COMMITTER_EMAIL": "t@example.com",
+    }
     return subprocess.run(["git", *args], cwd=cwd, env=env, check=True, capture_output=True, text=True).stdout
 
 
@@ -200,8 +219,9 @@ def dvc_project(root: Path, params: dict, extra_dirs=()) -> dict:
     for rel in ("pipeline", "src/lapla", *extra_dirs):
         shutil.copytree(REPO / rel, root / rel, ignore=ignore)
     write_params(root, params)
-    env = venv_env(PYTHONPATH=str(root / "src"), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true",
-                   DVC_NO_ANALYTICS="1")
+    env = venv_env(
+        PYTHONPATH=str(root / "src"), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true", DVC_NO_ANALYTICS="1"
+    )
     for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "DVC_EXP_NAME", "DVC_EXP_BASELINE_REV"):
         env.pop(var, None)
     git_commit_all(root, "code")

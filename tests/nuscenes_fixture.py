@@ -24,9 +24,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
-
 from nuscenes.utils.splits import create_splits_scenes
+from PIL import Image
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK")
 LIDAR = "LIDAR_TOP"
@@ -104,8 +103,19 @@ def write_nuscenes_fixture(root: Path, version: str = "v1.0-mini", scenes: int =
     tables: dict[str, list[dict]] = {
         name: []
         for name in (
-            "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
-            "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility",
+            "attribute",
+            "calibrated_sensor",
+            "category",
+            "ego_pose",
+            "instance",
+            "log",
+            "map",
+            "sample",
+            "sample_annotation",
+            "sample_data",
+            "scene",
+            "sensor",
+            "visibility",
         )
     }
     tables["category"] = [{"token": token("category", n), "name": n, "description": n} for n in CATEGORIES.values()]
@@ -134,8 +144,12 @@ def write_nuscenes_fixture(root: Path, version: str = "v1.0-mini", scenes: int =
         name = (train_names if split == "train" else val_names)[s // 2]
         facts["scenes"].append(_write_scene(root, tables, s, name, split, kind, samples_per_scene))
     tables["map"] = [
-        {"token": map_token, "log_tokens": [r["token"] for r in tables["log"]], "category": "semantic_prior",
-         "filename": map_file}
+        {
+            "token": map_token,
+            "log_tokens": [r["token"] for r in tables["log"]],
+            "category": "semantic_prior",
+            "filename": map_file,
+        }
     ]
     (root / version).mkdir(parents=True, exist_ok=True)
     for name, records in tables.items():
@@ -147,16 +161,26 @@ def _write_scene(root: Path, tables: dict, s: int, name: str, split: str, kind: 
     scene_token, log_token = token("scene", name), token("log", name)
     logfile = f"n015-2018-07-{10 + s:02d}-11-22-45+0800"
     tables["log"].append(
-        {"token": log_token, "logfile": logfile, "vehicle": "n015", "date_captured": f"2018-07-{10 + s:02d}",
-         "location": "singapore-onenorth"}
+        {
+            "token": log_token,
+            "logfile": logfile,
+            "vehicle": "n015",
+            "date_captured": f"2018-07-{10 + s:02d}",
+            "location": "singapore-onenorth",
+        }
     )
     calibrated = {}
     for ch in CAMERAS + (LIDAR,):
         calibrated[ch] = token("calibrated_sensor", name, ch)
         intrinsic = [] if ch == LIDAR else [[40.0, 0.0, 32.0], [0.0, 40.0, 18.0], [0.0, 0.0, 1.0]]
         tables["calibrated_sensor"].append(
-            {"token": calibrated[ch], "sensor_token": token("sensor", ch), "translation": [1.0, 0.0, 1.5],
-             "rotation": [1.0, 0.0, 0.0, 0.0], "camera_intrinsic": intrinsic}
+            {
+                "token": calibrated[ch],
+                "sensor_token": token("sensor", ch),
+                "translation": [1.0, 0.0, 1.5],
+                "rotation": [1.0, 0.0, 0.0, 0.0],
+                "camera_intrinsic": intrinsic,
+            }
         )
 
     poses = ego_trajectory(kind, (400.0 + 300.0 * s, 1100.0 + 50.0 * s, 0.4 + 0.5 * s), n)
@@ -165,8 +189,13 @@ def _write_scene(root: Path, tables: dict, s: int, name: str, split: str, kind: 
     images: dict[str, dict[str, Path]] = {}
     for k, sample_token in enumerate(sample_tokens):
         tables["sample"].append(
-            {"token": sample_token, "timestamp": timestamps[k], "scene_token": scene_token,
-             "prev": sample_tokens[k - 1] if k > 0 else "", "next": sample_tokens[k + 1] if k + 1 < n else ""}
+            {
+                "token": sample_token,
+                "timestamp": timestamps[k],
+                "scene_token": scene_token,
+                "prev": sample_tokens[k - 1] if k > 0 else "",
+                "next": sample_tokens[k + 1] if k + 1 < n else "",
+            }
         )
         images[sample_token] = {}
         for c, ch in enumerate(CAMERAS + (LIDAR,)):
@@ -179,17 +208,28 @@ def _write_scene(root: Path, tables: dict, s: int, name: str, split: str, kind: 
                 images[sample_token][ch] = root / filename
             pose_token = token("ego_pose", name, ch, k)
             tables["ego_pose"].append(
-                {"token": pose_token, "timestamp": timestamps[k], "rotation": quaternion_from_yaw(poses[k, 2]),
-                 "translation": [float(poses[k, 0]), float(poses[k, 1]), 0.0]}
+                {
+                    "token": pose_token,
+                    "timestamp": timestamps[k],
+                    "rotation": quaternion_from_yaw(poses[k, 2]),
+                    "translation": [float(poses[k, 0]), float(poses[k, 1]), 0.0],
+                }
             )
             tables["sample_data"].append(
-                {"token": token("sample_data", name, ch, k), "sample_token": sample_token,
-                 "ego_pose_token": pose_token, "calibrated_sensor_token": calibrated[ch],
-                 "timestamp": timestamps[k], "fileformat": "pcd" if ch == LIDAR else "jpg", "is_key_frame": True,
-                 "height": 0 if ch == LIDAR else IMAGE_SIZE[1], "width": 0 if ch == LIDAR else IMAGE_SIZE[0],
-                 "filename": filename,
-                 "prev": token("sample_data", name, ch, k - 1) if k > 0 else "",
-                 "next": token("sample_data", name, ch, k + 1) if k + 1 < n else ""}
+                {
+                    "token": token("sample_data", name, ch, k),
+                    "sample_token": sample_token,
+                    "ego_pose_token": pose_token,
+                    "calibrated_sensor_token": calibrated[ch],
+                    "timestamp": timestamps[k],
+                    "fileformat": "pcd" if ch == LIDAR else "jpg",
+                    "is_key_frame": True,
+                    "height": 0 if ch == LIDAR else IMAGE_SIZE[1],
+                    "width": 0 if ch == LIDAR else IMAGE_SIZE[0],
+                    "filename": filename,
+                    "prev": token("sample_data", name, ch, k - 1) if k > 0 else "",
+                    "next": token("sample_data", name, ch, k + 1) if k + 1 < n else "",
+                }
             )
 
     for agent, (category, start_xy, start_heading, size) in AGENTS.items():
@@ -204,24 +244,49 @@ def _write_scene(root: Path, tables: dict, s: int, name: str, split: str, kind: 
             attribute = "pedestrian.moving" if agent == "walker" else "vehicle.moving"
             attributes = [] if agent == "cone" else [token("attribute", attribute)]
             tables["sample_annotation"].append(
-                {"token": ann_tokens[k], "sample_token": sample_tokens[k],
-                 "instance_token": token("instance", name, agent),
-                 "visibility_token": "4", "attribute_tokens": attributes,
-                 "translation": [float(xy[0]), float(xy[1]), size[2] / 2], "size": list(size),
-                 "rotation": quaternion_from_yaw(heading),
-                 "prev": ann_tokens[k - 1] if k > 0 else "",
-                 "next": ann_tokens[k + 1] if k + 1 < len(ann_tokens) else "",
-                 "num_lidar_pts": 10, "num_radar_pts": 1}
+                {
+                    "token": ann_tokens[k],
+                    "sample_token": sample_tokens[k],
+                    "instance_token": token("instance", name, agent),
+                    "visibility_token": "4",
+                    "attribute_tokens": attributes,
+                    "translation": [float(xy[0]), float(xy[1]), size[2] / 2],
+                    "size": list(size),
+                    "rotation": quaternion_from_yaw(heading),
+                    "prev": ann_tokens[k - 1] if k > 0 else "",
+                    "next": ann_tokens[k + 1] if k + 1 < len(ann_tokens) else "",
+                    "num_lidar_pts": 10,
+                    "num_radar_pts": 1,
+                }
             )
         tables["instance"].append(
-            {"token": token("instance", name, agent), "category_token": token("category", CATEGORIES[category]),
-             "nbr_annotations": len(ann_tokens), "first_annotation_token": ann_tokens[0],
-             "last_annotation_token": ann_tokens[-1]}
+            {
+                "token": token("instance", name, agent),
+                "category_token": token("category", CATEGORIES[category]),
+                "nbr_annotations": len(ann_tokens),
+                "first_annotation_token": ann_tokens[0],
+                "last_annotation_token": ann_tokens[-1],
+            }
         )
 
     tables["scene"].append(
-        {"token": scene_token, "log_token": log_token, "nbr_samples": n, "first_sample_token": sample_tokens[0],
-         "last_sample_token": sample_tokens[-1], "name": name, "description": f"fixture, {kind} drive"}
+        {
+            "token": scene_token,
+            "log_token": log_token,
+            "nbr_samples": n,
+            "first_sample_token": sample_tokens[0],
+            "last_sample_token": sample_tokens[-1],
+            "name": name,
+            "description": f"fixture, {kind} drive",
+        }
     )
-    return {"name": name, "token": scene_token, "split": split, "kind": kind, "sample_tokens": sample_tokens,
-            "timestamps": timestamps, "ego_poses": poses, "images": images}
+    return {
+        "name": name,
+        "token": scene_token,
+        "split": split,
+        "kind": kind,
+        "sample_tokens": sample_tokens,
+        "timestamps": timestamps,
+        "ego_poses": poses,
+        "images": images,
+    }

@@ -36,7 +36,9 @@ def mlp(factory):
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory, factory, mlp):
     root = tmp_path_factory.mktemp("baselines") / "models" / "baselines"
-    paths = bp.export_baselines(root, factory.layout, mlp, {"dataset_digest": "d" * 64, "ego_mlp": {"fit": {"steps": 20}}})
+    paths = bp.export_baselines(
+        root, factory.layout, mlp, {"dataset_digest": "d" * 64, "ego_mlp": {"fit": {"steps": 20}}}
+    )
     return paths
 
 
@@ -45,7 +47,7 @@ def straight_history(p: int, step_m: float, accel: float = 0.0, dt: float = 0.5)
     dt, constant acceleration ``accel``."""
     t = -dt * np.arange(p, -1, -1, dtype=np.float64)
     v0 = step_m / dt + accel * dt / 2  # speed now, so that the last step is step_m long
-    x = v0 * t + accel * t ** 2 / 2
+    x = v0 * t + accel * t**2 / 2
     return np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1).astype(np.float32)
 
 
@@ -89,8 +91,9 @@ def test_constant_velocity_repeats_the_last_displacement(exported, factory):
     hist = straight_history(lay.history_steps, 3.0)
     theta = 0.3  # the last step points 0.3 rad left of the current heading (a turning car)
     hist[-2, :2] = [-3.0 * np.cos(theta), -3.0 * np.sin(theta)]
-    out = planner.plan({"images": [], "ego_history": hist, "history_valid": np.ones(len(hist), bool),
-                        "command": "left", "speed": 6.0})
+    out = planner.plan(
+        {"images": [], "ego_history": hist, "history_valid": np.ones(len(hist), bool), "command": "left", "speed": 6.0}
+    )
     k = np.arange(1, lay.future_steps + 1)[:, None]
     assert out["plan"].dtype == np.float32 and out["plan"].shape == (lay.future_steps, 3)
     assert out["candidates"].shape == (1, lay.future_steps, 3)
@@ -98,8 +101,9 @@ def test_constant_velocity_repeats_the_last_displacement(exported, factory):
     np.testing.assert_allclose(out["plan"][:, 2], theta, atol=1e-6)  # heading: the direction of motion
     np.testing.assert_array_equal(out["candidates"][0], out["plan"])
     # without a valid previous pose: speed x dt straight ahead (eval_open's rule)
-    out = planner.plan({"ego_history": hist, "history_valid": np.r_[np.zeros(len(hist) - 1, bool), True],
-                        "command": 1, "speed": 4.0})
+    out = planner.plan(
+        {"ego_history": hist, "history_valid": np.r_[np.zeros(len(hist) - 1, bool), True], "command": 1, "speed": 4.0}
+    )
     np.testing.assert_allclose(out["plan"], np.c_[2.0 * k, 0 * k, 0 * k], atol=1e-6)
     # standing still: zero steps keep heading 0
     out = planner.plan({"ego_history": np.zeros_like(hist), "command": 1, "speed": 0.0})
@@ -110,8 +114,13 @@ def test_ego_mlp_plans_what_eval_open_scores(exported, factory, mlp):
     planner = bp.load(str(exported["ego_mlp"]))
     assert planner.params.variant == "ego_mlp"
     frame = factory(step=99)
-    obs = {"ego_history": frame.ego_history, "history_valid": frame.history_valid, "command": frame.command,
-           "speed": frame.speed, "acceleration": frame.acceleration}
+    obs = {
+        "ego_history": frame.ego_history,
+        "history_valid": frame.history_valid,
+        "command": frame.command,
+        "speed": frame.speed,
+        "acceleration": frame.acceleration,
+    }
     out = planner.plan(obs)
     want = baselines.predict_ego_mlp(mlp, [frame])[0]
     np.testing.assert_allclose(out["plan"][:, :2], want, atol=1e-5)  # the exported weights and scale
@@ -125,8 +134,13 @@ def test_ego_mlp_plan_follows_command_history_and_speed(exported, factory):
     hist = straight_history(lay.history_steps, 3.0)
     obs = {"ego_history": hist, "history_valid": np.ones(len(hist), bool), "command": "straight", "speed": 6.0}
     base = planner.plan(obs)["plan"]
-    for change in ({"command": "left"}, {"command": 0}, {"ego_history": straight_history(lay.history_steps, 1.0)},
-                   {"speed": 12.0}, {"history_valid": np.r_[False, np.ones(len(hist) - 1, bool)]}):
+    for change in (
+        {"command": "left"},
+        {"command": 0},
+        {"ego_history": straight_history(lay.history_steps, 1.0)},
+        {"speed": 12.0},
+        {"history_valid": np.r_[False, np.ones(len(hist) - 1, bool)]},
+    ):
         other = planner.plan({**obs, **change})["plan"]
         assert np.abs(other - base).max() > 1e-4, change
     np.testing.assert_array_equal(planner.plan({**obs, "command": 1})["plan"], base)  # 1 == "straight"
@@ -158,8 +172,15 @@ def test_eval_open_exports_the_mlp_it_scores(tmp_path, factory):
     from lapla.eval import run_open
 
     data = write_dataset(tmp_path / "data", factory)
-    params = validate_section("eval_open", {"planner": None, "ego_mlp": {"hidden": 8, "steps": 5},
-                                            "plot_frames": 0, "baselines_output": str(tmp_path / "models" / "baselines")})
+    params = validate_section(
+        "eval_open",
+        {
+            "planner": None,
+            "ego_mlp": {"hidden": 8, "steps": 5},
+            "plot_frames": 0,
+            "baselines_output": str(tmp_path / "models" / "baselines"),
+        },
+    )
     result = run_open.run(params, str(data), 0)
     paths = run_open.export_baselines(result, params, str(data), 0)
     assert sorted(p.name for p in (tmp_path / "models" / "baselines").iterdir()) == ["constant_velocity", "ego_mlp"]
@@ -168,16 +189,28 @@ def test_eval_open_exports_the_mlp_it_scores(tmp_path, factory):
     assert config["dataset_digest"] == json.loads((data / "manifest.json").read_text())["dataset_digest"]
     val = list(iter_frames(data, "val"))
     planner = bp.load(paths["ego_mlp"])
-    served = np.stack([planner.plan({"ego_history": f.ego_history, "history_valid": f.history_valid,
-                                     "command": f.command, "speed": f.speed, "acceleration": f.acceleration})["plan"]
-                       for f in val])
+    served = np.stack(
+        [
+            planner.plan(
+                {
+                    "ego_history": f.ego_history,
+                    "history_valid": f.history_valid,
+                    "command": f.command,
+                    "speed": f.speed,
+                    "acceleration": f.acceleration,
+                }
+            )["plan"]
+            for f in val
+        ]
+    )
     rows = dict(result["rows"])
     scored = run_open.score(served[..., :2], run_open.arrays(val))
     assert scored["uniad"]["l2_avg"] == pytest.approx(rows["ego-status MLP"]["uniad"]["l2_avg"], abs=1e-5)
     cv = bp.load(paths["constant_velocity"])
     served = np.stack([cv.plan(run_open.observation(f))["plan"][:, :2] for f in val])
-    np.testing.assert_allclose(served, np.stack([baselines.constant_velocity(f, factory.layout.future_steps)
-                                                 for f in val]), atol=1e-6)
+    np.testing.assert_allclose(
+        served, np.stack([baselines.constant_velocity(f, factory.layout.future_steps) for f in val]), atol=1e-6
+    )
     off = validate_section("eval_open", {"planner": None, "baselines": ["constant_velocity"], "baselines_output": None})
     assert run_open.export_baselines(run_open.run(off, str(data), 0), off, str(data), 0) == {}
 
@@ -232,8 +265,9 @@ def start(client, layout, uuid, steps=5, route_y=0.0):
     client.start_session(uuid, random_seed=1, scene_id="scene", cameras=cams)
     for k in range(steps):
         t = T0 + k * DT_US
-        client.submit_images(uuid, {c: encode_png(np.full((16, 16, 3), 40 * k % 256, np.uint8)) for c in layout.cameras},
-                             t - 1000, t)
+        client.submit_images(
+            uuid, {c: encode_png(np.full((16, 16, 3), 40 * k % 256, np.uint8)) for c in layout.cameras}, t - 1000, t
+        )
         client.submit_egomotion(uuid, [(t, 3.0 * k, 0.0, 0.5, 0.0)], linear_velocity=(6.0, 0.0, 0.0))
         x = np.arange(5.0, 81.0, 5.0)  # the route ahead, bending left by route_y per 10 m
         client.submit_route(uuid, np.c_[x, route_y * x / 10.0, np.zeros_like(x)], t)
@@ -301,22 +335,54 @@ def test_closed_loop_rows_for_both_baselines(tmp_path):
         f.history_valid[:] = True
     mlp = baselines.fit_ego_mlp(frames, layout.future_steps, hidden=16, steps=20, lr=0.01, seed=0)
     paths = bp.export_baselines(tmp_path / "models" / "baselines", layout, mlp)
-    (tmp_path / "scenarios.yaml").write_text(yaml.safe_dump({
-        "version": 3, "name": "baselines", "simulator": "metadrive-simulator 0.4.3", "warmup_s": 2.0,
-        "scenarios": [{"id": "s0", "map": "CS", "map_seed": 5000, "traffic_density": 0.1, "duration_s": 4.0,
-                       "seed": 0, "route_m": 15.0}]}))
+    (tmp_path / "scenarios.yaml").write_text(
+        yaml.safe_dump(
+            {
+                "version": 3,
+                "name": "baselines",
+                "simulator": "metadrive-simulator 0.4.3",
+                "warmup_s": 2.0,
+                "scenarios": [
+                    {
+                        "id": "s0",
+                        "map": "CS",
+                        "map_seed": 5000,
+                        "traffic_density": 0.1,
+                        "duration_s": 4.0,
+                        "seed": 0,
+                        "route_m": 15.0,
+                    }
+                ],
+            }
+        )
+    )
     params = repo_params()
-    params["eval_closed"].update(scenarios=str(tmp_path / "scenarios.yaml"), shards=1, gif_scenarios=[],
-                                 planners={k: str(v) for k, v in paths.items()}, default="constant_velocity")
+    params["eval_closed"].update(
+        scenarios=str(tmp_path / "scenarios.yaml"),
+        shards=1,
+        gif_scenarios=[],
+        planners={k: str(v) for k, v in paths.items()},
+        default="constant_velocity",
+    )
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     env = venv_env(OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true")
     for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT"):
         env.pop(var, None)
     python = str(REPO / ".venv" / "bin" / "python")
-    for args in (["eval_closed.py", "constant_velocity", "0"], ["eval_closed.py", "ego_mlp", "0"],
-                 ["eval_closed.py", "expert", "0"], ["eval_closed_report.py"]):
-        proc = subprocess.run([python, str(REPO / "pipeline" / args[0]), *args[1:]], cwd=tmp_path, env=env,
-                              capture_output=True, text=True, timeout=600)
+    for args in (
+        ["eval_closed.py", "constant_velocity", "0"],
+        ["eval_closed.py", "ego_mlp", "0"],
+        ["eval_closed.py", "expert", "0"],
+        ["eval_closed_report.py"],
+    ):
+        proc = subprocess.run(
+            [python, str(REPO / "pipeline" / args[0]), *args[1:]],
+            cwd=tmp_path,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         assert proc.returncode == 0, f"{args} failed:\n{proc.stdout}\n{proc.stderr[-4000:]}"
     from lapla.vla.planner import artifact_digest
 

@@ -24,8 +24,14 @@ def smoke(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MLFLOW_DISABLE_TELEMETRY": "true"}
     env.pop("MLFLOW_TRACKING_URI", None)
-    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "run.py"), "--smoke", "--out", str(out),
-                           "--workdir", str(out)], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / "run.py"), "--smoke", "--out", str(out), "--workdir", str(out)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out, proc.stdout
 
@@ -45,10 +51,16 @@ def test_smoke_run_writes_every_report(smoke):
 
     lat = json.loads((out / "planner_latency.json").read_text())["configs"]
     assert set(lat) == {"tiny", "mid_short", "mid_long"}
-    for name, c in lat.items():
+    for c in lat.values():
         n = c["candidates"]
-        for k in (f"lapla_n{n}/model", "lapla_n1/model", "ar_tokens/model", "ar_tokens/prefill", "ar_tokens/context",
-                  "batch"):
+        for k in (
+            f"lapla_n{n}/model",
+            "lapla_n1/model",
+            "ar_tokens/model",
+            "ar_tokens/prefill",
+            "ar_tokens/context",
+            "batch",
+        ):
             _stat(c["ms"][k])
         assert c["ratios"][f"ar_over_lapla_n{n}_model_p50"] > 0 and c["ratios"][f"n{n}_over_n1_model_p50"] > 0
         assert c["context_tokens"] == c["sequence_tokens"] - c["future_steps"] > c["visual_tokens"]
@@ -59,8 +71,12 @@ def test_smoke_run_writes_every_report(smoke):
     for k in ("plan", "session_step", "grpc_step"):
         _stat(srv["ms"][k])
     assert srv["images_per_step"] == 4 and srv["runs"] == srv["ms"]["grpc_step"]["n"]
-    assert set(srv["overhead_ms"]) == {"grpc_step_minus_plan_p50", "grpc_step_minus_server_plan_p50",
-                                       "session_step_minus_plan_p50", "drive_rpc_minus_server_plan_p50"}
+    assert set(srv["overhead_ms"]) == {
+        "grpc_step_minus_plan_p50",
+        "grpc_step_minus_server_plan_p50",
+        "session_step_minus_plan_p50",
+        "drive_rpc_minus_server_plan_p50",
+    }
     assert srv["overhead_ms"]["grpc_step_minus_server_plan_p50"] > 0  # six submits and a drive cost something
 
     tr = json.loads((out / "training.json").read_text())
@@ -89,15 +105,27 @@ def test_smoke_run_writes_every_report(smoke):
 
 def _results(ratio_tiny: float, bon: float, overhead: float, loader_over_step: float, noop_s: float) -> dict:
     def cfg(r):
-        return {"candidates": 20, "parameters": {"text_model": 1e5}, "context_tokens": 366,
-                "ratios": {"ar_over_lapla_n20_model_p50": r, "n20_over_n1_model_p50": bon}}
+        return {
+            "candidates": 20,
+            "parameters": {"text_model": 1e5},
+            "context_tokens": 366,
+            "ratios": {"ar_over_lapla_n20_model_p50": r, "n20_over_n1_model_p50": bon},
+        }
 
-    return {"planner_latency": {"configs": {"tiny": cfg(ratio_tiny), "mid_short": cfg(1.2)}},
-            "serving": {"images_per_step": 4, "overhead_ms": {"grpc_step_minus_plan_p50": overhead + 5.0,
-                                                              "grpc_step_minus_server_plan_p50": overhead}},
-            "training": {"loader_over_step": loader_over_step, "samples_per_s": {"loader": 500.0, "step": 50.0}},
-            "pipeline": {"smoke": False, "noop": {"measured": True, "s": {"p50": noop_s}},
-                         "recorded": {"summary": {"recorded": 0}}, "cold": None}}
+    return {
+        "planner_latency": {"configs": {"tiny": cfg(ratio_tiny), "mid_short": cfg(1.2)}},
+        "serving": {
+            "images_per_step": 4,
+            "overhead_ms": {"grpc_step_minus_plan_p50": overhead + 5.0, "grpc_step_minus_server_plan_p50": overhead},
+        },
+        "training": {"loader_over_step": loader_over_step, "samples_per_s": {"loader": 500.0, "step": 50.0}},
+        "pipeline": {
+            "smoke": False,
+            "noop": {"measured": True, "s": {"p50": noop_s}},
+            "recorded": {"summary": {"recorded": 0}},
+            "cold": None,
+        },
+    }
 
 
 def test_goals_judge_the_figures():
@@ -112,16 +140,35 @@ def test_goals_judge_the_figures():
     older["training"]["run"] = {"date": "2030-01-01T00:00:00+00:00"}
     dated = {g["key"]: g["source"] for g in report.goals(older, "2030-01-01T00:00:00+00:00")}
     assert dated["serving"] == "live 2029-12-31 (earlier run)" and dated["loader"] == "live"
-    missing = report.goals({"pipeline": {"noop": {"measured": False, "reason": "2 stage(s) out of date"},
-                                         "recorded": {"summary": {}}, "cold": None}})
+    missing = report.goals(
+        {
+            "pipeline": {
+                "noop": {"measured": False, "reason": "2 stage(s) out of date"},
+                "recorded": {"summary": {}},
+                "cold": None,
+            }
+        }
+    )
     assert missing[0]["met"] is None and "out of date" in missing[0]["value"]
 
 
 def test_readme_block_is_replaced_in_place():
-    summary = {"date": "2030-01-01T00:00:00+00:00", "smoke": False, "seconds": 300.0, "benchmarks": ["serving"],
-               "machine": {"cpu": "Some CPU", "usable_cores": 2, "logical_cores": 2, "torch": "2.x",
-                           "torch_threads": 1, "python": "3.11", "load_average": [0.5, 0.4, 0.3]},
-               "results": _results(3.4, 1.02, 1.5, 10.0, 4.0)}
+    summary = {
+        "date": "2030-01-01T00:00:00+00:00",
+        "smoke": False,
+        "seconds": 300.0,
+        "benchmarks": ["serving"],
+        "machine": {
+            "cpu": "Some CPU",
+            "usable_cores": 2,
+            "logical_cores": 2,
+            "torch": "2.x",
+            "torch_threads": 1,
+            "python": "3.11",
+            "load_average": [0.5, 0.4, 0.3],
+        },
+        "results": _results(3.4, 1.02, 1.5, 10.0, 4.0),
+    }
     text = f"# x\n\nbefore\n{report.BEGIN}\nold table\n{report.END}\nafter\n"
     new = report.update_readme(text, summary)
     assert new.startswith("# x\n\nbefore\n") and new.endswith("\nafter\n") and "old table" not in new
@@ -139,11 +186,18 @@ def test_cold_repro_times_each_stage_in_a_throwaway_clone(tmp_path):
     repo = tmp_path / "project"
     repo.mkdir()
     (repo / "params.yaml").write_text("word: a\n")
-    (repo / "dvc.yaml").write_text("stages:\n  first:\n    cmd: cp params.yaml a.txt\n    params: [word]\n"
-                                   "    outs: [a.txt]\n  second:\n    cmd: cp a.txt b.txt\n    deps: [a.txt]\n"
-                                   "    outs: [b.txt]\n")
-    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
-           "GIT_COMMITTER_EMAIL": "t@t"}
+    (repo / "dvc.yaml").write_text(
+        "stages:\n  first:\n    cmd: cp params.yaml a.txt\n    params: [word]\n"
+        "    outs: [a.txt]\n  second:\n    cmd: cp a.txt b.txt\n    deps: [a.txt]\n"
+        "    outs: [b.txt]\n"
+    )
+    env = {
+        **os.environ,
+        "GIT_AUTHOR_NAME": "t",
+        "GIT_AUTHOR_EMAIL": "t@t",
+        "GIT_COMMITTER_NAME": "t",
+        "GIT_COMMITTER_EMAIL": "t@t",
+    }
     dvc = str(Path(sys.executable).parent / "dvc")
     for cmd in (["git", "init", "-q"], [dvc, "init", "-q"], ["git", "add", "-A"], ["git", "commit", "-q", "-m", "x"]):
         subprocess.run(cmd, cwd=repo, env=env, check=True, capture_output=True)

@@ -15,8 +15,13 @@ DT = 0.5
 
 def corpus(count=300, seed=0, **kwargs):
     bp = sections(tiny_params())[1].bicycle
-    defaults = dict(wheelbase=bp.wheelbase, max_speed=bp.max_speed, max_accel=bp.max_accel,
-                    max_steer_deg=bp.max_steer_deg, val_share=bp.val_share)
+    defaults = dict(
+        wheelbase=bp.wheelbase,
+        max_speed=bp.max_speed,
+        max_accel=bp.max_accel,
+        max_steer_deg=bp.max_steer_deg,
+        val_share=bp.val_share,
+    )
     return list(bicycle.iter_trajectories(count, bp.steps, DT, seed=seed, **{**defaults, **kwargs}))
 
 

@@ -40,8 +40,9 @@ def test_compare_only_names_what_moved(tmp_path):
     root.mkdir()
     env = venv_env(DVC_NO_ANALYTICS="1")
     git(root, "init", "-q")
-    (root / "dvc.yaml").write_text(yaml.safe_dump({"stages": {"score": {
-        "cmd": "true", "metrics": [{"metrics.json": {"cache": False}}]}}}))
+    (root / "dvc.yaml").write_text(
+        yaml.safe_dump({"stages": {"score": {"cmd": "true", "metrics": [{"metrics.json": {"cache": False}}]}}})
+    )
     (root / "metrics.json").write_text(json.dumps({"success_rate": 66.7, "wall_s": 10.0, "rows": {"l2": 3.17}}))
     subprocess.run(["dvc", "init", "-q"], cwd=root, env=env, check=True, capture_output=True)
     git_commit_all(root, "committed run")
@@ -58,5 +59,7 @@ def test_compare_only_names_what_moved(tmp_path):
     assert "1 of 2 metrics moved" in moved.stdout and "metrics.json:success_rate" in moved.stdout
     assert "66.7" in moved.stdout and "61.7" in moved.stdout and "rows.l2" not in moved.stdout
 
-    missing = subprocess.run([*script, "--tolerance", str(tmp_path / "nope.yaml")], env=env, capture_output=True, text=True)
+    missing = subprocess.run(
+        [*script, "--tolerance", str(tmp_path / "nope.yaml")], env=env, capture_output=True, text=True
+    )
     assert missing.returncode == 2 and "nope.yaml not found" in missing.stderr

@@ -3,7 +3,6 @@ through the installed console script) and ``params check``."""
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import shutil
@@ -29,8 +28,9 @@ LAYOUT = validate_section("extract", repo_params()["extract"]).layout
 
 def bicycle_windows(count: int, seed: int) -> np.ndarray:
     rows = iter_trajectories(count, 40, LAYOUT.dt, seed=seed)
-    return np.concatenate([windows_from_trajectory(np.asarray(r["poses"]), LAYOUT.history_steps, LAYOUT.future_steps)
-                           for r in rows])
+    return np.concatenate(
+        [windows_from_trajectory(np.asarray(r["poses"]), LAYOUT.history_steps, LAYOUT.future_steps) for r in rows]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +38,15 @@ def frozen_prior(tmp_path_factory) -> Path:
     """A tiny prior (the repo's `prior` section, shrunk) with k-means-initialised, EMA-updated
     codebooks, saved and exported frozen."""
     root = tmp_path_factory.mktemp("cli-prior")
-    config = train.prior_config(PRIOR, LAYOUT.history_steps, LAYOUT.future_steps, LAYOUT.dt,
-                                codebook_sizes=(8, 8, 16, 16), hidden_dim=16, latent_dim=4)
+    config = train.prior_config(
+        PRIOR,
+        LAYOUT.history_steps,
+        LAYOUT.future_steps,
+        LAYOUT.dt,
+        codebook_sizes=(8, 8, 16, 16),
+        hidden_dim=16,
+        latent_dim=4,
+    )
     torch.manual_seed(0)
     model = ResidualVQVAE(config)
     x = features_from_poses(torch.from_numpy(bicycle_windows(8, seed=0)))
@@ -66,6 +73,7 @@ def reconstruct(prior, inp, out) -> int:
 
 
 # ------------------------------------------------------------------ prior reconstruct
+
 
 def test_reconstruct_round_trip(frozen_prior, poses_file, tmp_path, capsys):
     path, poses = poses_file
@@ -181,16 +189,33 @@ def test_console_script(frozen_prior, poses_file, tmp_path):
     out = tmp_path / "recon.npy"
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
     env["OMP_NUM_THREADS"] = "1"
-    done = subprocess.run([str(REPO / ".venv" / "bin" / "lapla"), "prior", "reconstruct", "--prior", str(frozen_prior),
-                           "--input", str(path), "--output", str(out)], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [
+            str(REPO / ".venv" / "bin" / "lapla"),
+            "prior",
+            "reconstruct",
+            "--prior",
+            str(frozen_prior),
+            "--input",
+            str(path),
+            "--output",
+            str(out),
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     assert "mean position error" in done.stdout
-    np.testing.assert_array_equal(np.load(out), reconstruct_trajectories(load_frozen(frozen_prior),
-                                                                         torch.from_numpy(poses)).numpy())
+    np.testing.assert_array_equal(
+        np.load(out), reconstruct_trajectories(load_frozen(frozen_prior), torch.from_numpy(poses)).numpy()
+    )
 
 
 # ------------------------------------------------------------------ params check
+
 
 def test_params_check_repo_params(capsys):
     assert main(["params", "check", "--params", str(PARAMS_PATH)]) == 0
@@ -199,14 +224,19 @@ def test_params_check_repo_params(capsys):
     assert {"base", "extract", "prior", "quantizers", "freeze"} <= {line.split(":")[0] for line in out}
 
 
-@pytest.mark.parametrize("mutate, expected", [
-    pytest.param(lambda p: p["prior"]["train"].update(batch_size=4), "prior.train.batch_size = 4", id="range"),
-    pytest.param(lambda p: p["prior"].update(codebook_sizes=[64, 1]), "prior.codebook_sizes.1 = 1", id="list-item"),
-    pytest.param(lambda p: p["freeze"].update(registered_model=""), "freeze.registered_model = ''", id="empty"),
-    pytest.param(lambda p: p["quantizers"].update(stepz=3), "quantizers.stepz: unknown key", id="unknown-key"),
-    pytest.param(lambda p: p.update(nonsense={"a": 1}), "no params section named 'nonsense'", id="unknown-section"),
-    pytest.param(lambda p: p.update(prior=[1, 2]), "prior = [1, 2]: the section must be a mapping", id="not-mapping"),
-])
+@pytest.mark.parametrize(
+    "mutate, expected",
+    [
+        pytest.param(lambda p: p["prior"]["train"].update(batch_size=4), "prior.train.batch_size = 4", id="range"),
+        pytest.param(lambda p: p["prior"].update(codebook_sizes=[64, 1]), "prior.codebook_sizes.1 = 1", id="list-item"),
+        pytest.param(lambda p: p["freeze"].update(registered_model=""), "freeze.registered_model = ''", id="empty"),
+        pytest.param(lambda p: p["quantizers"].update(stepz=3), "quantizers.stepz: unknown key", id="unknown-key"),
+        pytest.param(lambda p: p.update(nonsense={"a": 1}), "no params section named 'nonsense'", id="unknown-section"),
+        pytest.param(
+            lambda p: p.update(prior=[1, 2]), "prior = [1, 2]: the section must be a mapping", id="not-mapping"
+        ),
+    ],
+)
 def test_params_check_bad_params(mutate, expected, tmp_path, capsys):
     params = repo_params()
     mutate(params)

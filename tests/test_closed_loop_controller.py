@@ -68,8 +68,9 @@ def test_pose_tracking_steers_towards_the_plan_yaw():
         Gains(heading_gain=-0.1)
 
 
-def track(map_blocks: str, seed: int, speed: float, steps: int = 150, gains: Gains | None = None,
-          yaw_error: float = 0.0):
+def track(
+    map_blocks: str, seed: int, speed: float, steps: int = 150, gains: Gains | None = None, yaw_error: float = 0.0
+):
     """Warm up 2 s with IDM, then track perfect plans (their yaws ``yaw_error`` off their path's
     direction); returns (|lateral error|, speeds) after it."""
     from lapla.closed_loop import metrics, runtime

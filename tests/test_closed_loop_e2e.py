@@ -22,15 +22,31 @@ def rig_layout():
     from lapla.data.camera_rig import CameraSpec
     from lapla.data.schema import Layout
 
-    specs = [CameraSpec("CAM_FRONT", 32, 32, 70.0, 1.5, 0.0, 1.5, 0.0, 5.0),
-             CameraSpec("CAM_BACK", 32, 32, 110.0, -1.0, 0.0, 1.5, 180.0, 5.0)]
-    return Layout(cameras=tuple(s.name for s in specs), history_frames=1, history_steps=4, future_steps=6, dt=0.5,
-                  image_width=32, image_height=32, rig={s.name: s.to_dict() for s in specs})
+    specs = [
+        CameraSpec("CAM_FRONT", 32, 32, 70.0, 1.5, 0.0, 1.5, 0.0, 5.0),
+        CameraSpec("CAM_BACK", 32, 32, 110.0, -1.0, 0.0, 1.5, 180.0, 5.0),
+    ]
+    return Layout(
+        cameras=tuple(s.name for s in specs),
+        history_frames=1,
+        history_steps=4,
+        future_steps=6,
+        dt=0.5,
+        image_width=32,
+        image_height=32,
+        rig={s.name: s.to_dict() for s in specs},
+    )
 
 
 def run(root: Path, env: dict, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([str(REPO / ".venv" / "bin" / "python"), *args], cwd=root, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [str(REPO / ".venv" / "bin" / "python"), *args],
+        cwd=root,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def finish(proc: subprocess.Popen, timeout: float = 300) -> str:
@@ -46,15 +62,40 @@ def project(tmp_path_factory):
     root = tmp_path_factory.mktemp("closed-loop")
     planner = root / "build" / "planner"  # where tiny_planner exports it
     scenario_file = root / "scenarios.yaml"
-    scenario_file.write_text(yaml.safe_dump({
-        "version": 3, "name": "e2e", "simulator": "metadrive-simulator 0.4.3", "warmup_s": 2.0,
-        "scenarios": [{"id": "s0", "map": "CS", "map_seed": 5000, "traffic_density": 0.1, "duration_s": 5.0,
-                       "seed": 0, "route_m": 20.0},
-                      {"id": "s1", "map": "XS", "map_seed": 5003, "traffic_density": 0.2, "duration_s": 4.0,
-                       "seed": 1, "route_m": 15.0}]}))
+    scenario_file.write_text(
+        yaml.safe_dump(
+            {
+                "version": 3,
+                "name": "e2e",
+                "simulator": "metadrive-simulator 0.4.3",
+                "warmup_s": 2.0,
+                "scenarios": [
+                    {
+                        "id": "s0",
+                        "map": "CS",
+                        "map_seed": 5000,
+                        "traffic_density": 0.1,
+                        "duration_s": 5.0,
+                        "seed": 0,
+                        "route_m": 20.0,
+                    },
+                    {
+                        "id": "s1",
+                        "map": "XS",
+                        "map_seed": 5003,
+                        "traffic_density": 0.2,
+                        "duration_s": 4.0,
+                        "seed": 1,
+                        "route_m": 15.0,
+                    },
+                ],
+            }
+        )
+    )
     params = repo_params()
-    params["eval_closed"].update(scenarios=str(scenario_file), planners={"lapla": str(planner)}, shards=1,
-                                 gif_scenarios=["s0"])
+    params["eval_closed"].update(
+        scenarios=str(scenario_file), planners={"lapla": str(planner)}, shards=1, gif_scenarios=["s0"]
+    )
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     env = venv_env(OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true")
     for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT"):
@@ -109,8 +150,15 @@ def test_report(project):
     assert m["planner_digest"] == artifact_digest(project["planner"])
     assert m["scenarios"] == 2 and m["scenario_file_version"] == 3
     assert list(m["rows"]) == ["LaPla M3", "IDM expert"] and m["closed_loop"] == m["rows"]["LaPla M3"]
-    keys = {"success_rate", "fault_collision_rate", "offroad_rate", "route_completion", "planner_fps", "jerk",
-            "lateral_acceleration"}
+    keys = {
+        "success_rate",
+        "fault_collision_rate",
+        "offroad_rate",
+        "route_completion",
+        "planner_fps",
+        "jerk",
+        "lateral_acceleration",
+    }
     assert all(set(r) == keys for r in m["rows"].values())
     assert m["closed_loop"]["planner_fps"] > 0 and m["rows"]["IDM expert"]["planner_fps"] is None
     assert 0 <= m["closed_loop"]["route_completion"] <= 100
@@ -151,19 +199,47 @@ def test_lapla_eval_closed_scores_rows_on_any_scenario_file(project):
     from lapla.closed_loop.shard import read_rows
 
     root, out = project["root"], project["root"] / "tune"
-    proc = run(root, project["env"], "-m", "lapla.cli", "eval", "closed", "--planner", f"lapla={project['planner']}",
-               "--planner", "expert", "--scenarios", str(root / "scenarios.yaml"), "--output", str(out))
+    proc = run(
+        root,
+        project["env"],
+        "-m",
+        "lapla.cli",
+        "eval",
+        "closed",
+        "--planner",
+        f"lapla={project['planner']}",
+        "--planner",
+        "expert",
+        "--scenarios",
+        str(root / "scenarios.yaml"),
+        "--output",
+        str(out),
+    )
     log = finish(proc)
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["rows"]) == {"lapla", "expert"} and f"lapla: SR" in log
+    assert set(summary["rows"]) == {"lapla", "expert"} and "lapla: SR" in log
     assert all(r["scenarios"] == 2 for r in summary["rows"].values())
-    stage = {r["scenario"]: r for r in read_rows(root / "reports" / "eval_closed" / "shards" / "lapla-0" / "scenarios.csv")}
+    stage = {
+        r["scenario"]: r for r in read_rows(root / "reports" / "eval_closed" / "shards" / "lapla-0" / "scenarios.csv")
+    }
     mine = {r["scenario"]: r for r in read_rows(out / "lapla" / "scenarios.csv")}
     assert set(mine) == {"s0", "s1"}
     for sid, r in mine.items():  # deterministic: the same rollouts as the stage's
         same = {k: v for k, v in r.items() if k not in ("wall_s", "planner_fps")}
         assert same == {k: v for k, v in stage[sid].items() if k not in ("wall_s", "planner_fps")}
-    bad = run(root, project["env"], "-m", "lapla.cli", "eval", "closed", "--planner", "nope", "--scenarios",
-              str(root / "scenarios.yaml"), "--output", str(out))
+    bad = run(
+        root,
+        project["env"],
+        "-m",
+        "lapla.cli",
+        "eval",
+        "closed",
+        "--planner",
+        "nope",
+        "--scenarios",
+        str(root / "scenarios.yaml"),
+        "--output",
+        str(out),
+    )
     _, err = bad.communicate(timeout=120)
     assert bad.returncode == 2 and "expected ROW=PATH" in err

@@ -33,8 +33,10 @@ def test_contact_at_fault_wins_over_rear():
 
 
 def test_drivable_off_road():
-    road = [np.array([[-50, -3.5], [50, -3.5], [50, 0.0], [-50, 0.0]]),  # two lanes side by side
-            np.array([[-50, 0.0], [50, 0.0], [50, 3.5], [-50, 3.5]])]
+    road = [
+        np.array([[-50, -3.5], [50, -3.5], [50, 0.0], [-50, 0.0]]),  # two lanes side by side
+        np.array([[-50, 0.0], [50, 0.0], [50, 3.5], [-50, 3.5]]),
+    ]
     d = metrics.Drivable(road)
     assert not d.off_road(0.0, 0.0, 0.0, 4.5, 1.9)  # straddling the seam between the lanes
     assert not d.off_road(0.0, 2.4, 0.0, 4.5, 1.9)  # touching the edge within the tolerance
@@ -69,8 +71,17 @@ def steps_of(n, speed=8.0, contact_at=None, kind="front", offroad_at=None, stall
         contact[contact_at] = kind
     if offroad_at is not None:
         offroad[offroad_at:] = [True] * (n - offroad_at)
-    return {"t": t, "x": x, "y": np.zeros(n), "yaw": np.zeros(n), "speed": v, "progress": x,
-            "on_route": np.ones(n, bool), "contact": contact, "offroad": offroad}
+    return {
+        "t": t,
+        "x": x,
+        "y": np.zeros(n),
+        "yaw": np.zeros(n),
+        "speed": v,
+        "progress": x,
+        "on_route": np.ones(n, bool),
+        "contact": contact,
+        "offroad": offroad,
+    }
 
 
 def test_summary_clean_run_and_route_completion():
@@ -103,13 +114,34 @@ def test_summary_comfort_sees_a_hard_stop():
 
 
 def test_aggregate():
-    rows = [{"success": True, "fault_collision": False, "offroad": False, "route_completion": 100.0, "jerk": 1.0,
-             "lateral_acceleration": 0.5},
-            {"success": False, "fault_collision": True, "offroad": True, "route_completion": 50.0, "jerk": 3.0,
-             "lateral_acceleration": 1.5}]
+    rows = [
+        {
+            "success": True,
+            "fault_collision": False,
+            "offroad": False,
+            "route_completion": 100.0,
+            "jerk": 1.0,
+            "lateral_acceleration": 0.5,
+        },
+        {
+            "success": False,
+            "fault_collision": True,
+            "offroad": True,
+            "route_completion": 50.0,
+            "jerk": 3.0,
+            "lateral_acceleration": 1.5,
+        },
+    ]
     agg = metrics.aggregate(rows, 2.5)
-    assert agg == {"success_rate": 50.0, "fault_collision_rate": 50.0, "offroad_rate": 50.0, "route_completion": 75.0,
-                   "planner_fps": 2.5, "jerk": 2.0, "lateral_acceleration": 1.0}
+    assert agg == {
+        "success_rate": 50.0,
+        "fault_collision_rate": 50.0,
+        "offroad_rate": 50.0,
+        "route_completion": 75.0,
+        "planner_fps": 2.5,
+        "jerk": 2.0,
+        "lateral_acceleration": 1.0,
+    }
     assert tuple(agg) == metrics.AGGREGATE_KEYS
     with pytest.raises(ValueError, match="no scenario rows"):
         metrics.aggregate([], None)

@@ -34,9 +34,24 @@ def test_the_versioned_scenario_file():
 
 
 def write_scenarios(path: Path, n: int = 3, **changes) -> Path:
-    doc = {"version": 7, "name": "t", "simulator": "metadrive-simulator 0.4.3", "warmup_s": 2.0,
-           "scenarios": [{"id": f"s{i}", "map": "CS", "map_seed": 10 + i, "traffic_density": 0.1, "duration_s": 6.0,
-                          "seed": i, "route_m": 20.0} for i in range(n)]}
+    doc = {
+        "version": 7,
+        "name": "t",
+        "simulator": "metadrive-simulator 0.4.3",
+        "warmup_s": 2.0,
+        "scenarios": [
+            {
+                "id": f"s{i}",
+                "map": "CS",
+                "map_seed": 10 + i,
+                "traffic_density": 0.1,
+                "duration_s": 6.0,
+                "seed": i,
+                "route_m": 20.0,
+            }
+            for i in range(n)
+        ],
+    }
     doc.update(changes)
     path.write_text(yaml.safe_dump(doc))
     return path
@@ -62,7 +77,9 @@ def test_bad_scenario_files_name_the_problem(tmp_path):
 
 def test_params_section():
     params = validate_section("eval_closed", repo_params()["eval_closed"])
-    assert params.rows() == ["lapla", "ar_tokens", "constant_velocity", "ego_mlp", "expert"] and params.default == "lapla"
+    assert (
+        params.rows() == ["lapla", "ar_tokens", "constant_velocity", "ego_mlp", "expert"] and params.default == "lapla"
+    )
     assert params.scenarios == "configs/scenarios/closed_loop_v1.yaml"
     with pytest.raises(ParamsError, match=r"eval_closed.replan_hz = 3"):
         validate_section("eval_closed", {"replan_hz": 3})
@@ -82,21 +99,50 @@ def fake_planner(path: Path, variant: str) -> Path:
 
 
 def row(planner, scenario, success=True, rc=100.0):
-    return {"planner": planner, "scenario": scenario, "map": "CS", "map_seed": 1, "traffic_density": 0.1,
-            "duration_s": 6.0, "route_m": 20.0, "success": success, "fault_collision": not success,
-            "contact": None if success else "front", "fault_collision_t": None if success else 3.0,
-            "rear_ended": False, "offroad": False, "offroad_t": None, "progress_m": rc / 5, "route_completion": rc,
-            "finished": rc >= 100, "jerk": 1.0, "jerk_max": 2.0, "lateral_acceleration": 0.5,
-            "lateral_acceleration_max": 1.0, "mean_speed": 5.0, "ended": "time", "handover_t": 2.0, "drives": 8,
-            "planner_fps": 10.0, "wall_s": 1.0}
+    return {
+        "planner": planner,
+        "scenario": scenario,
+        "map": "CS",
+        "map_seed": 1,
+        "traffic_density": 0.1,
+        "duration_s": 6.0,
+        "route_m": 20.0,
+        "success": success,
+        "fault_collision": not success,
+        "contact": None if success else "front",
+        "fault_collision_t": None if success else 3.0,
+        "rear_ended": False,
+        "offroad": False,
+        "offroad_t": None,
+        "progress_m": rc / 5,
+        "route_completion": rc,
+        "finished": rc >= 100,
+        "jerk": 1.0,
+        "jerk_max": 2.0,
+        "lateral_acceleration": 0.5,
+        "lateral_acceleration_max": 1.0,
+        "mean_speed": 5.0,
+        "ended": "time",
+        "handover_t": 2.0,
+        "drives": 8,
+        "planner_fps": 10.0,
+        "wall_s": 1.0,
+    }
 
 
 def write_shard(root: Path, name: str, shard: int, ids: list[str], digest, version=7, planner=True):
     d = report.shard_dir(root, name, shard)
     write_rows([row(name, i, success=(i != "s1")) for i in ids], d / "scenarios.csv")
-    timing = {"wall_s": 2.0, "sim_s": 1.0, "render_s": 0.1, "scenario_file_version": version, "planner_digest": digest,
-              "drive_s": [0.05, 0.07] if planner else [], "plan_s": [0.04, 0.05] if planner else [],
-              "replan_s": [0.08, 0.1] if planner else []}
+    timing = {
+        "wall_s": 2.0,
+        "sim_s": 1.0,
+        "render_s": 0.1,
+        "scenario_file_version": version,
+        "planner_digest": digest,
+        "drive_s": [0.05, 0.07] if planner else [],
+        "plan_s": [0.04, 0.05] if planner else [],
+        "replan_s": [0.08, 0.1] if planner else [],
+    }
     (d / "timing.json").write_text(json.dumps(timing))
 
 
@@ -106,9 +152,15 @@ def setup(tmp_path):
 
     lapla = fake_planner(tmp_path / "planner", "M3")
     ar = fake_planner(tmp_path / "planner_ar", "ar_tokens")
-    params = validate_section("eval_closed", {"scenarios": str(write_scenarios(tmp_path / "s.yaml")), "shards": 2,
-                                              "planners": {"lapla": str(lapla), "ar_tokens": str(ar)},
-                                              "output": str(tmp_path / "out")})
+    params = validate_section(
+        "eval_closed",
+        {
+            "scenarios": str(write_scenarios(tmp_path / "s.yaml")),
+            "shards": 2,
+            "planners": {"lapla": str(lapla), "ar_tokens": str(ar)},
+            "output": str(tmp_path / "out"),
+        },
+    )
     digests = {"lapla": artifact_digest(lapla), "ar_tokens": artifact_digest(ar), "expert": None}
     root = tmp_path / "out"
     for name in params.rows():
@@ -124,8 +176,15 @@ def test_merge_builds_the_report(setup):
     assert m["planner_digest"] == digests["lapla"] and m["scenarios"] == 3 and m["scenario_file_version"] == 7
     assert list(m["rows"]) == ["LaPla M3", "ar_tokens", "IDM expert"]
     assert m["closed_loop"] == m["rows"]["LaPla M3"]
-    assert set(m["closed_loop"]) == {"success_rate", "fault_collision_rate", "offroad_rate", "route_completion",
-                                     "planner_fps", "jerk", "lateral_acceleration"}
+    assert set(m["closed_loop"]) == {
+        "success_rate",
+        "fault_collision_rate",
+        "offroad_rate",
+        "route_completion",
+        "planner_fps",
+        "jerk",
+        "lateral_acceleration",
+    }
     assert m["closed_loop"]["success_rate"] == pytest.approx(200 / 3)
     assert m["closed_loop"]["planner_fps"] == pytest.approx(4 / 0.36)  # 4 replans in 0.36 s
     assert m["rows"]["IDM expert"]["planner_fps"] is None
@@ -174,4 +233,3 @@ def test_merge_refuses_shard_folders_of_no_current_shard(setup):
         report.build(params, root)
     assert "shard folders of no current row or shard (eval_closed.shards = 2" in str(e.value)
     assert "lapla-2, old_row-0; remove them" in str(e.value)
-

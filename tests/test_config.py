@@ -6,6 +6,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pydantic
 import pytest
 import yaml
 from conftest import REPO, repo_params, tiny_params, write_params
@@ -34,8 +35,13 @@ def test_repo_params_are_valid_and_shrink():
     assert isinstance(base, BaseParams) and isinstance(extract, ExtractParams)
     assert [c.name for c in extract.cameras] == ["CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK"]
     tiny = validate_section("extract", tiny_params()["extract"])
-    assert (tiny.metadrive.train_maps, tiny.metadrive.val_maps, tiny.metadrive.episode_seconds,
-            tiny.metadrive.map_blocks, tiny.bicycle.trajectories) == (1, 1, 8, 2, 50)
+    assert (
+        tiny.metadrive.train_maps,
+        tiny.metadrive.val_maps,
+        tiny.metadrive.episode_seconds,
+        tiny.metadrive.map_blocks,
+        tiny.bicycle.trajectories,
+    ) == (1, 1, 8, 2, 50)
     assert tiny.layout == extract.layout  # only the named knobs shrink
 
 
@@ -70,6 +76,7 @@ def test_several_errors_reported_together():
     def mutate(e):
         e["metadrive"]["traffic_density"] = 1.5
         e["bicycle"]["val_share"] = 1.0
+
     msg = extract_error(mutate)
     assert "extract.metadrive.traffic_density = 1.5" in msg and "extract.bicycle.val_share = 1.0" in msg
 
@@ -160,7 +167,7 @@ def test_missing_section(tmp_path):
 
 def test_sections_are_frozen():
     extract = validate_section("extract", repo_params()["extract"])
-    with pytest.raises(Exception):
+    with pytest.raises(pydantic.ValidationError, match="frozen"):
         extract.shard_frames = 3
 
 
@@ -169,8 +176,13 @@ def test_entry_point_rejects_bad_params_and_creates_nothing(tmp_path):
     params["extract"]["metadrive"]["traffic_density"] = 1.5
     write_params(tmp_path, params)
     before = sorted(p.name for p in tmp_path.iterdir())
-    proc = subprocess.run([sys.executable, str(REPO / "pipeline" / "extract.py")], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "pipeline" / "extract.py")],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2, proc.stderr
     assert "extract.metadrive.traffic_density" in proc.stderr and "1.5" in proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == before == ["params.yaml"]
@@ -179,8 +191,13 @@ def test_entry_point_rejects_bad_params_and_creates_nothing(tmp_path):
 
 
 def test_entry_point_missing_params_file(tmp_path):
-    proc = subprocess.run([sys.executable, str(REPO / "pipeline" / "extract.py")], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "pipeline" / "extract.py")],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2
     assert "params.yaml does not exist" in proc.stderr
     assert list(tmp_path.iterdir()) == []

@@ -130,15 +130,35 @@ def _torchrun(root: Path, *modes: str) -> dict:
 
     script = root / "worker.py"
     script.write_text(WORKER)
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "TORCH_EXTENSIONS_DIR": str(root / "torch_extensions"),
-           "WORKER_SHAPE": f"{STEPS},{PER_RANK},{WORLD}", "MLFLOW_DISABLE_TELEMETRY": "true",
-           "PYTHONWARNINGS": "ignore"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", f"--nproc_per_node={WORLD}",
-           "--master_addr=127.0.0.1", f"--master_port={_free_port()}", str(script), str(root), *modes]
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "TORCH_EXTENSIONS_DIR": str(root / "torch_extensions"),
+        "WORKER_SHAPE": f"{STEPS},{PER_RANK},{WORLD}",
+        "MLFLOW_DISABLE_TELEMETRY": "true",
+        "PYTHONWARNINGS": "ignore",
+    }
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nnodes=1",
+        f"--nproc_per_node={WORLD}",
+        "--master_addr=127.0.0.1",
+        f"--master_port={_free_port()}",
+        str(script),
+        str(root),
+        *modes,
+    ]
     proc = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, f"{modes} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
-    return {mode: {"ranks": [json.loads((root / f"{mode}_rank{r}.json").read_text()) for r in range(WORLD)],
-                   "weights": torch.load(root / f"{mode}_weights.pt", weights_only=True)} for mode in modes}
+    return {
+        mode: {
+            "ranks": [json.loads((root / f"{mode}_rank{r}.json").read_text()) for r in range(WORLD)],
+            "weights": torch.load(root / f"{mode}_weights.pt", weights_only=True),
+        }
+        for mode in modes
+    }
 
 
 @pytest.fixture(scope="module")
@@ -149,8 +169,12 @@ def runs(tmp_path_factory):
 
     def get(mode: str) -> dict:
         if mode not in cache:
-            cache.update(_torchrun(root / "ddp" if mode == "ddp" else root / "zero",
-                                   *(["ddp"] if mode == "ddp" else ["zero2", "zero3"])))
+            cache.update(
+                _torchrun(
+                    root / "ddp" if mode == "ddp" else root / "zero",
+                    *(["ddp"] if mode == "ddp" else ["zero2", "zero3"]),
+                )
+            )
         return cache[mode]
 
     (root / "ddp").mkdir()
@@ -185,8 +209,10 @@ def _assert_matches_ddp(ddp: dict, ds: dict, stage: int) -> float:
         torch.testing.assert_close(wb["init"][k], wa["init"][k], rtol=0, atol=0)  # same seed, same start
         assert (wa["final"][k] - wa["init"][k]).abs().max() > 1e-3, f"{k} did not train"
         torch.testing.assert_close(wb["final"][k], wa["final"][k], rtol=1e-5, atol=1e-6)
-    print(f"max |w(DDP) - w(ZeRO-{stage})| after {STEPS} steps: "
-          f"{max(float((wa['final'][k] - wb['final'][k]).abs().max()) for k in wa['final']):.3g}")
+    print(
+        f"max |w(DDP) - w(ZeRO-{stage})| after {STEPS} steps: "
+        f"{max(float((wa['final'][k] - wb['final'][k]).abs().max()) for k in wa['final']):.3g}"
+    )
     return worst
 
 
@@ -204,6 +230,7 @@ def test_zero3_matches_ddp(runs):
 
 # ------------------------------------------------------------------ in-process unit tests
 
+
 def test_strategy_constructs_on_cpu_and_stock_refuses(monkeypatch):
     monkeypatch.setenv("DS_ACCELERATOR", "cpu")  # before deepspeed is imported (the strategy sets it too)
     import lightning as L
@@ -220,8 +247,15 @@ def test_strategy_constructs_on_cpu_and_stock_refuses(monkeypatch):
     assert get_accelerator().device_name() == "cpu" and get_accelerator().communication_backend_name() == "gloo"
     assert strategy.config["zero_optimization"]["stage"] == 3 and strategy.zero_stage_3
     assert strategy.process_group_backend == "gloo"
-    trainer = L.Trainer(accelerator="cpu", devices=1, strategy=strategy, logger=False, max_steps=1,
-                        enable_checkpointing=False, enable_progress_bar=False)
+    trainer = L.Trainer(
+        accelerator="cpu",
+        devices=1,
+        strategy=strategy,
+        logger=False,
+        max_steps=1,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+    )
     assert trainer.strategy is strategy and isinstance(strategy.accelerator, CPUAccelerator)
     assert strategy.root_device == torch.device("cpu")
 
@@ -257,6 +291,7 @@ def test_strategy_for_deepspeed():
 
 # ------------------------------------------------------------------ the finetune path, 1 CPU process
 
+
 @pytest.fixture
 def one_process_group(monkeypatch):
     """Leave no process group nor rendezvous variables behind (DeepSpeed inits one in this process)."""
@@ -285,8 +320,15 @@ def test_finetune_deepspeed_one_process(tmp_path, one_process_group):
     from lapla.distributed import DeepSpeedCPUStrategy
     from lapla.vla.module import LAST, fit_vla
 
-    layout = Layout(cameras=("CAM_A", "CAM_B"), history_frames=1, history_steps=4, future_steps=6, dt=0.5,
-                    image_width=16, image_height=16)
+    layout = Layout(
+        cameras=("CAM_A", "CAM_B"),
+        history_frames=1,
+        history_steps=4,
+        future_steps=6,
+        dt=0.5,
+        image_width=16,
+        image_height=16,
+    )
     data, prior = write_dataset(tmp_path / "data", FrameFactory(layout)), write_prior(tmp_path)
     steps = 4  # 8 train frames, batch 4: 2 steps an epoch
 

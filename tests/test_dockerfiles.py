@@ -33,8 +33,11 @@ def _args(text: str) -> dict[str, str]:
 def _instructions(text: str) -> list[tuple[str, str]]:
     """(instruction, arguments) with continuation lines joined and comments dropped."""
     joined = re.sub(r"\\\n", " ", "\n".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("#")))
-    return [(ln.split(None, 1)[0].upper(), ln.split(None, 1)[1] if " " in ln.strip() else "")
-            for ln in joined.splitlines() if ln.strip()]
+    return [
+        (ln.split(None, 1)[0].upper(), ln.split(None, 1)[1] if " " in ln.strip() else "")
+        for ln in joined.splitlines()
+        if ln.strip()
+    ]
 
 
 def test_all_three_images_exist():
@@ -88,9 +91,9 @@ def test_structure(path):
     ins = _instructions(path.read_text())
     names = [i for i, _ in ins]
     assert names.count("FROM") >= 2 and any(" AS build" in a for i, a in ins if i == "FROM")  # multi-stage
-    final = names[len(names) - 1 - names[::-1].index("FROM"):]
-    last = dict(ins[len(names) - len(final):])
-    user = [a for i, a in ins[len(names) - len(final):] if i == "USER"]
+    final = names[len(names) - 1 - names[::-1].index("FROM") :]
+    last = dict(ins[len(names) - len(final) :])
+    user = [a for i, a in ins[len(names) - len(final) :] if i == "USER"]
     assert user and user[-1].split(":")[0] not in ("root", "0"), user  # non-root in the final stage
     assert "HEALTHCHECK" in last and "dockerfiles/healthcheck.py" in last["HEALTHCHECK"]
     label = " ".join(a for i, a in ins if i == "LABEL")
@@ -115,8 +118,9 @@ def test_cuda_prebuilds_deepspeed_ops_and_ascend_pins_the_npu_accelerator():
 
 
 def test_dockerignore_keeps_the_context_small():
-    ignored = {ln.strip() for ln in (REPO / ".dockerignore").read_text().splitlines()
-               if ln.strip() and not ln.startswith("#")}
+    ignored = {
+        ln.strip() for ln in (REPO / ".dockerignore").read_text().splitlines() if ln.strip() and not ln.startswith("#")
+    }
     assert {".git", ".venv", "data", "models", "mlflow.db", "mlartifacts", ".dvc/cache"} <= ignored
     assert not {"src", "pipeline", "params.yaml", "requirements.lock", "dvc.yaml"} & ignored
 
@@ -138,9 +142,13 @@ def health_server():
 
 
 def _probe(target: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(REPO / "dockerfiles" / "healthcheck.py"), target],
-                          capture_output=True, text=True, timeout=60, env={"LAPLA_HEALTH_TIMEOUT_S": "2",
-                                                                          "PATH": "/usr/bin:/bin"})
+    return subprocess.run(
+        [sys.executable, str(REPO / "dockerfiles" / "healthcheck.py"), target],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={"LAPLA_HEALTH_TIMEOUT_S": "2", "PATH": "/usr/bin:/bin"},
+    )
 
 
 def test_healthcheck_probe(health_server):

@@ -94,8 +94,12 @@ def _run(cwd: Path, env: dict, *cmd: str) -> subprocess.CompletedProcess:
 
 def _digest(root: Path) -> dict[str, str]:
     """sha256 of every file of the pipeline's outputs."""
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for d in ("data", "models", "reports") for p in sorted((root / d).rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for d in ("data", "models", "reports")
+        for p in sorted((root / d).rglob("*"))
+        if p.is_file()
+    }
 
 
 def _ran(log: Path) -> list[str]:
@@ -107,8 +111,14 @@ def project(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("dvc_remote")
     a, remote, log = tmp / "a", tmp / "remote", tmp / "runs.log"
     a.mkdir()
-    env = venv_env(RUN_LOG=str(log), DVC_NO_ANALYTICS="1", GIT_AUTHOR_NAME="t", GIT_AUTHOR_EMAIL="t@t",
-                   GIT_COMMITTER_NAME="t", GIT_COMMITTER_EMAIL="t@t")
+    env = venv_env(
+        RUN_LOG=str(log),
+        DVC_NO_ANALYTICS="1",
+        GIT_AUTHOR_NAME="t",
+        GIT_AUTHOR_EMAIL="t@t",
+        GIT_COMMITTER_NAME="t",
+        GIT_COMMITTER_EMAIL="t@t",
+    )
     (a / "dvc.yaml").write_text(DVC_YAML)
     (a / "prepare.py").write_text(PREPARE)
     (a / "features.py").write_text(FEATURES)

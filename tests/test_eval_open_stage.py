@@ -28,8 +28,15 @@ def scored(tmp_path_factory):
 def test_rows_cover_planner_oracle_blanked_and_baselines(scored):
     _, planner, result = scored
     labels = [label for label, _ in result["rows"]]
-    assert sorted(labels) == sorted(["LaPla M3 (N=1 plan)", "LaPla M3 (N=4 oracle)",
-                                     "LaPla M3 (N=1 plan, cameras blanked)", "constant velocity", "ego-status MLP"])
+    assert sorted(labels) == sorted(
+        [
+            "LaPla M3 (N=1 plan)",
+            "LaPla M3 (N=4 oracle)",
+            "LaPla M3 (N=1 plan, cameras blanked)",
+            "constant velocity",
+            "ego-status MLP",
+        ]
+    )
     rows = dict(result["rows"])
     for label, r in rows.items():
         if "oracle" in label:
@@ -85,14 +92,21 @@ def test_stage_script_logs_every_row_to_mlflow(scored):
     project.mkdir()
     params = repo_params()
     params["extract"]["output"] = str(tmp / "data")
-    params["eval_open"].update({"planner": str(planner), "ego_mlp": {"hidden": 16, "steps": 5, "lr": 0.01},
-                                "plot_frames": 2})
+    params["eval_open"].update(
+        {"planner": str(planner), "ego_mlp": {"hidden": 16, "steps": 5, "lr": 0.01}, "plot_frames": 2}
+    )
     write_params(project, params)
     env = venv_env(OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true")
     for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "DVC_EXP_NAME", "LAPLA_PIPELINE_RUN_ID"):
         env.pop(var, None)
-    proc = subprocess.run([sys.executable, str(REPO / "pipeline" / "eval_open.py")], cwd=project, env=env,
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "pipeline" / "eval_open.py")],
+        cwd=project,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     metrics = json.loads((project / "reports" / "eval_open" / "metrics.json").read_text())
     assert "LaPla M3 (N=1 plan, cameras blanked)" in metrics["rows"]

@@ -23,6 +23,7 @@ def snapshot(root):
 
 # ------------------------------------------------------------------ (a) reject_reason
 
+
 @pytest.fixture
 def good(frame_factory):
     frame = frame_factory(scene="s0", step=4)
@@ -71,14 +72,23 @@ def test_reject_non_monotonic_timestamp(good, frame_factory):
 
 # ------------------------------------------------------------------ (b), (c) extract.run with a fake source
 
+
 def fake_source(bad: bool = True, good_per_scene: int = 10):
     """A source_frames stand-in: 2 train scenes + 1 val scene of good frames; with ``bad``, one frame
     of each reject reason (4 in all) interleaved."""
 
     def source_frames(params, base, layout, counts, trajectories):
         factory = FrameFactory(layout)
-        trajectories.append({"trajectory_id": "fake/0", "source": "metadrive", "split": "train", "kind": "driving",
-                             "dt": 0.5, "poses": [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]})
+        trajectories.append(
+            {
+                "trajectory_id": "fake/0",
+                "source": "metadrive",
+                "split": "train",
+                "kind": "driving",
+                "dt": 0.5,
+                "poses": [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]],
+            }
+        )
         counts["episodes"] += 3
         for scene, split in (("a", "train"), ("b", "train"), ("c", "val")):
             for step in range(good_per_scene):
@@ -94,11 +104,18 @@ def fake_source(bad: bool = True, good_per_scene: int = 10):
                 elif step == 4:
                     yield factory(scene=scene, step=step, split=split, sample_id="dup-time")  # same time as step 4
                 elif step == 6:
-                    yield factory(scene=scene, step=step, split=split, timestamp_us=frame.timestamp_us + 1,
-                                  images=[b""] * len(frame.images), sample_id="no-images")
+                    yield factory(
+                        scene=scene,
+                        step=step,
+                        split=split,
+                        timestamp_us=frame.timestamp_us + 1,
+                        images=[b""] * len(frame.images),
+                        sample_id="no-images",
+                    )
                 elif step == 8:
-                    corrupt = factory(scene=scene, step=step, split=split, timestamp_us=frame.timestamp_us + 1,
-                                      sample_id="corrupt")
+                    corrupt = factory(
+                        scene=scene, step=step, split=split, timestamp_us=frame.timestamp_us + 1, sample_id="corrupt"
+                    )
                     corrupt.images = list(corrupt.images)
                     corrupt.images[-1] = b"not an image"
                     yield corrupt
@@ -117,8 +134,10 @@ def test_run_counts_rejects_and_keeps_good_frames(tmp_path, monkeypatch):
     base, params = fake_params(tmp_path, max_rejected_share=0.2, grid_views=2)
     report = extract.run(params, base)
     assert {f"rejected/{r}": report[f"rejected/{r}"] for r in REJECT_REASONS} == {
-        "rejected/non_finite_pose": 1, "rejected/missing_image": 1,
-        "rejected/undecodable_image": 1, "rejected/non_monotonic_timestamp": 1,
+        "rejected/non_finite_pose": 1,
+        "rejected/missing_image": 1,
+        "rejected/undecodable_image": 1,
+        "rejected/non_monotonic_timestamp": 1,
     }
     assert report["rejected/total"] == 4
     assert report["rejected/share"] == pytest.approx(4 / 34)
@@ -176,6 +195,7 @@ def test_run_fails_without_any_frame(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------ (d) real MetaDrive run
 
+
 @pytest.fixture(scope="module")
 def metadrive_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("metadrive")
@@ -226,6 +246,7 @@ def test_metadrive_extract(metadrive_run):
 
 # ------------------------------------------------------------------ (e) nuScenes through extract.run
 
+
 def nuscenes_params(tmp_path, dataroot, **overrides):
     params = tiny_params(source="nuscenes", output=str(tmp_path / "out"), **overrides)
     params["extract"]["nuscenes"].update(dataroot=str(dataroot), version="v1.0-mini")
@@ -272,20 +293,37 @@ def test_source_frames_signature():  # the contract the fakes above stand in for
     import inspect
 
     assert list(inspect.signature(extract.source_frames).parameters) == [
-        "params", "base", "layout", "counts", "trajectories"]
-
+        "params",
+        "base",
+        "layout",
+        "counts",
+        "trajectories",
+    ]
 
 
 # ------------------------------------------------------------------ (f) recovery data and cuts
+
 
 def _keyframes(n: int, noisy=(), off_road=()):
     from lapla.data.route import ROUTE_POINTS
     from lapla.data.sources.metadrive import Keyframe
 
-    return [Keyframe(timestamp_us=500_000 * k, pose=np.array([5.0 * k, 0.0, 0.0]), speed=10.0, command=1,
-                     route=np.zeros((ROUTE_POINTS, 2), np.float32), route_valid=True, off_road=k in off_road,
-                     noisy=k in noisy, lane_count=1, traffic=np.zeros((0, 8)), images=[b"png"] * 2)
-            for k in range(n)]
+    return [
+        Keyframe(
+            timestamp_us=500_000 * k,
+            pose=np.array([5.0 * k, 0.0, 0.0]),
+            speed=10.0,
+            command=1,
+            route=np.zeros((ROUTE_POINTS, 2), np.float32),
+            route_valid=True,
+            off_road=k in off_road,
+            noisy=k in noisy,
+            lane_count=1,
+            traffic=np.zeros((0, 8)),
+            images=[b"png"] * 2,
+        )
+        for k in range(n)
+    ]
 
 
 def test_frames_with_noise_or_off_road_in_their_future_are_dropped_history_kept():
@@ -294,8 +332,9 @@ def test_frames_with_noise_or_off_road_in_their_future_are_dropped_history_kept(
     from lapla.data.schema import Layout
     from lapla.data.sources.metadrive import frames_from_keyframes
 
-    layout = Layout(cameras=("CAM_A",), history_frames=1, history_steps=4, future_steps=6, dt=0.5,
-                    image_width=16, image_height=16)
+    layout = Layout(
+        cameras=("CAM_A",), history_frames=1, history_steps=4, future_steps=6, dt=0.5, image_width=16, image_height=16
+    )
     polygon = [np.array([[-100.0, -10.0], [200.0, -10.0], [200.0, 10.0], [-100.0, 10.0]])]
     counts = collections.Counter()
     keys = _keyframes(30, noisy={12}, off_road={20})
@@ -313,8 +352,9 @@ def test_steering_noise_bursts_are_seeded_bounded_and_off_by_default():
     params = tiny_params()["extract"]
     off = validate_section("extract", {**params, "metadrive": {**params["metadrive"], "recovery_share": 0.0}}).metadrive
     assert not any(SteeringNoise(off, seed, 0.1).next() for seed in range(20) for _ in range(50))
-    on = validate_section("extract", {**params, "metadrive": {**params["metadrive"], "recovery_share": 1.0,
-                                                             "noise_rate_hz": 1.0}}).metadrive
+    on = validate_section(
+        "extract", {**params, "metadrive": {**params["metadrive"], "recovery_share": 1.0, "noise_rate_hz": 1.0}}
+    ).metadrive
     a = [SteeringNoise(on, 3, 0.1).next() for _ in range(1)]
     seq = lambda seed: [n.next() for n in [SteeringNoise(on, seed, 0.1)] for _ in range(300)]  # noqa: E731
     assert seq(3) == seq(3) and seq(3) != seq(4) and a
@@ -344,8 +384,9 @@ def test_expert_lane_change_reaches_the_ego_policy(monkeypatch):
     monkeypatch.setattr(metadrive.envs, "MetaDriveEnv", lambda config: config)  # the config make_env builds
     params = tiny_params()["extract"]
     for lane_change in (True, False):
-        md = validate_section("extract", {**params, "metadrive": {**params["metadrive"],
-                                                                 "expert_lane_change": lane_change}}).metadrive
+        md = validate_section(
+            "extract", {**params, "metadrive": {**params["metadrive"], "expert_lane_change": lane_change}}
+        ).metadrive
         assert make_env(md, 1)["agent_policy"] is noisy_idm_policy(lane_change)
 
 
@@ -365,7 +406,9 @@ def test_scenario_pool_maps_drive_the_generators_block_strings(monkeypatch):
     params = tiny_params()["extract"]
 
     def section(kinds):
-        return validate_section("extract", {**params, "metadrive": {**params["metadrive"], "map_kinds": kinds}}).metadrive
+        return validate_section(
+            "extract", {**params, "metadrive": {**params["metadrive"], "map_kinds": kinds}}
+        ).metadrive
 
     random_, pool = section("random"), section("scenario_pool")
     start = pool.start_seed

@@ -57,8 +57,14 @@ def project(tmp_path_factory):
     with Repo(str(root)) as repo:
         stages = list(repo.index.stages)
         outs = sorted({str(Path(o.fs_path).relative_to(root)) for s in stages for o in s.outs})
-        deps = sorted({str(Path(d.fs_path).relative_to(root)) for s in stages for d in s.deps
-                       if hasattr(d, "fs_path") and not (root / Path(d.fs_path).relative_to(root)).exists()})
+        deps = sorted(
+            {
+                str(Path(d.fs_path).relative_to(root))
+                for s in stages
+                for d in s.deps
+                if hasattr(d, "fs_path") and not (root / Path(d.fs_path).relative_to(root)).exists()
+            }
+        )
     for i, p in enumerate(sorted(set(outs) | set(deps))):  # placeholders: a file, or a folder with one
         path = root / p
         if path.suffix:
@@ -87,10 +93,12 @@ def test_a_bad_param_leaves_every_output_intact(project, stage):
     before = tree_digest(root, project["outs"])
     write_params(root, with_value(project["params"], key, value))
     try:
-        proc = subprocess.run(["dvc", "repro", "--single-item", stage], cwd=root, env=env, capture_output=True,
-                              text=True, timeout=300)
-        check = subprocess.run(["lapla", "params", "check"], cwd=root, env=env, capture_output=True, text=True,
-                               timeout=120)
+        proc = subprocess.run(
+            ["dvc", "repro", "--single-item", stage], cwd=root, env=env, capture_output=True, text=True, timeout=300
+        )
+        check = subprocess.run(
+            ["lapla", "params", "check"], cwd=root, env=env, capture_output=True, text=True, timeout=120
+        )
     finally:
         write_params(root, project["params"])
     assert proc.returncode != 0, proc.stdout + proc.stderr

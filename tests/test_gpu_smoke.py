@@ -24,13 +24,20 @@ def smoke():
 def test_shell_script_parses_and_dry_runs(smoke, tmp_path, monkeypatch):
     subprocess.run(["bash", "-n", str(SCRIPT)], check=True)
     # the shell part with a stand-in interpreter (echo): its arguments and the commands it prints
-    proc = subprocess.run(["bash", str(SCRIPT), "--dry-run", "--steps", "5", "out-x"], capture_output=True, text=True,
-                          env=venv_env(PYTHON="/bin/echo"), timeout=60, cwd=tmp_path)
+    proc = subprocess.run(
+        ["bash", str(SCRIPT), "--dry-run", "--steps", "5", "out-x"],
+        capture_output=True,
+        text=True,
+        env=venv_env(PYTHON="/bin/echo"),
+        timeout=60,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     lines = proc.stdout.splitlines()
     assert lines[0] == "scripts/gpu_smoke.py plan"
-    assert lines[-1] == ("would run: /bin/echo scripts/gpu_smoke.py throughput --device cuda --preset mid "
-                         "--steps 5 --out out-x")
+    assert lines[-1] == (
+        "would run: /bin/echo scripts/gpu_smoke.py throughput --device cuda --preset mid --steps 5 --out out-x"
+    )
     assert not (REPO / "out-x").exists()
     # the Python part of --dry-run: the DeepSpeed strategy on CUDA and the mid preset, no device
     monkeypatch.setenv("DS_ACCELERATOR", "cpu")  # restored after the test (plan() only sets a default)

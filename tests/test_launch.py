@@ -45,7 +45,11 @@ def test_local_runs_the_script_itself():
 
     base = _base()
     assert launch_command(base, 1, "pipeline/finetune.py", ["--variant", "ar_tokens"], python="py") == [
-        "py", "pipeline/finetune.py", "--variant", "ar_tokens"]
+        "py",
+        "pipeline/finetune.py",
+        "--variant",
+        "ar_tokens",
+    ]
     env = launch_env(base, "cpu", {})
     assert env["DS_ACCELERATOR"] == "cpu" and env["LAPLA_DIST_BACKEND"] == "gloo"
     assert "MASTER_ADDR" not in env and "CUDA_VISIBLE_DEVICES" not in env
@@ -56,16 +60,30 @@ def test_torchrun_single_and_multi_node():
 
     base = _base(launcher="torchrun", device="cuda", launch={"visible_devices": "0,1,2,3,4,5,6,7"})
     cmd = launch_command(base, 8, "pipeline/finetune.py", [], python="py", environ={})
-    assert cmd == ["py", "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=8", "--node_rank=0",
-                   "--master_addr=127.0.0.1", "--master_port=29500", "-m", "lapla.launch", "--worker",
-                   "pipeline/finetune.py"]
+    assert cmd == [
+        "py",
+        "-m",
+        "torch.distributed.run",
+        "--nnodes=1",
+        "--nproc_per_node=8",
+        "--node_rank=0",
+        "--master_addr=127.0.0.1",
+        "--master_port=29500",
+        "-m",
+        "lapla.launch",
+        "--worker",
+        "pipeline/finetune.py",
+    ]
     env = launch_env(base, "cuda", {})
     assert env["CUDA_VISIBLE_DEVICES"] == "0,1,2,3,4,5,6,7" and env["DS_ACCELERATOR"] == "cuda"
     assert env["LAPLA_DIST_BACKEND"] == "nccl" and env["MASTER_PORT"] == "29500"
 
     # 4 nodes: the same params on every node, the node's rank and the head from the environment
-    base = _base(launcher="torchrun", device="npu", launch={"nnodes": 4, "master_addr": "10.0.0.1",
-                                                            "socket_ifname": "eth0", "visible_devices": "0,1"})
+    base = _base(
+        launcher="torchrun",
+        device="npu",
+        launch={"nnodes": 4, "master_addr": "10.0.0.1", "socket_ifname": "eth0", "visible_devices": "0,1"},
+    )
     node = {"NODE_RANK": "3", "MASTER_ADDR": "head-0", "MASTER_PORT": "31000"}
     cmd = launch_command(base, 2, "pipeline/finetune.py", [], python="py", environ=node)
     assert "--nnodes=4" in cmd and "--node_rank=3" in cmd and "--master_addr=head-0" in cmd
@@ -87,8 +105,9 @@ def test_deepspeed_launcher_and_local_rank_stripped():
     assert cmd[-6:] == ["--module", "lapla.launch", "--worker", "pipeline/finetune.py", "--variant", "ar_tokens"]
     with pytest.raises(ValueError, match="needs base.launch.hostfile"):
         launch_command(_base(launcher="deepspeed", launch={"nnodes": 2}), 8, "x.py", [], environ={})
-    cmd = launch_command(_base(launcher="deepspeed", launch={"nnodes": 2, "hostfile": "hosts"}), 8, "x.py", [],
-                         environ={})
+    cmd = launch_command(
+        _base(launcher="deepspeed", launch={"nnodes": 2, "hostfile": "hosts"}), 8, "x.py", [], environ={}
+    )
     assert "--hostfile=hosts" in cmd and "--num_nodes=2" in cmd
 
     assert strip_local_rank(["--variant", "ar_tokens", "--local_rank=3"]) == (["--variant", "ar_tokens"], 3)
@@ -112,20 +131,44 @@ def test_deepspeed_launcher_runs_the_workers(tmp_path):
     (tmp_path / "show.py").write_text(
         "import json, os, sys\nopen(f\"seen-{os.environ['RANK']}.json\", 'w').write(json.dumps({'argv': sys.argv[1:], "
         "**{k: os.environ.get(k) for k in ('RANK', 'LOCAL_RANK', 'WORLD_SIZE', 'LOCAL_WORLD_SIZE', 'NODE_RANK', "
-        "'DS_ACCELERATOR', 'LAPLA_LAUNCHER', 'LAPLA_DIST_BACKEND')}}))\n")
+        "'DS_ACCELERATOR', 'LAPLA_LAUNCHER', 'LAPLA_DIST_BACKEND')}}))\n"
+    )
     env = venv_env(OMP_NUM_THREADS="1")
-    for k in ("RANK", "LOCAL_RANK", "WORLD_SIZE", "LOCAL_WORLD_SIZE", "NODE_RANK", "DS_ACCELERATOR", "LAPLA_LAUNCHER",
-              "MASTER_ADDR", "MASTER_PORT"):
+    for k in (
+        "RANK",
+        "LOCAL_RANK",
+        "WORLD_SIZE",
+        "LOCAL_WORLD_SIZE",
+        "NODE_RANK",
+        "DS_ACCELERATOR",
+        "LAPLA_LAUNCHER",
+        "MASTER_ADDR",
+        "MASTER_PORT",
+    ):
         env.pop(k, None)
-    proc = subprocess.run([sys.executable, "-m", "lapla.launch", "show.py", "--variant", "M1"], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=180)
+    proc = subprocess.run(
+        [sys.executable, "-m", "lapla.launch", "show.py", "--variant", "M1"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     seen = [json.loads(p.read_text()) for p in sorted(tmp_path.glob("seen-*.json"))]
     assert [r["RANK"] for r in seen] == ["0", "1"], proc.stdout[-2000:]
     for rank, r in enumerate(seen):
-        assert r == {"argv": ["--variant", "M1"], "RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": "2",
-                     "LOCAL_WORLD_SIZE": "2", "NODE_RANK": "0", "DS_ACCELERATOR": "cpu", "LAPLA_LAUNCHER": "deepspeed",
-                     "LAPLA_DIST_BACKEND": "gloo"}
+        assert r == {
+            "argv": ["--variant", "M1"],
+            "RANK": str(rank),
+            "LOCAL_RANK": str(rank),
+            "WORLD_SIZE": "2",
+            "LOCAL_WORLD_SIZE": "2",
+            "NODE_RANK": "0",
+            "DS_ACCELERATOR": "cpu",
+            "LAPLA_LAUNCHER": "deepspeed",
+            "LAPLA_DIST_BACKEND": "gloo",
+        }
 
 
 def test_worker_accepts_local_rank_first(tmp_path):
@@ -135,22 +178,44 @@ def test_worker_accepts_local_rank_first(tmp_path):
     env = venv_env()
     for k in ("LOCAL_RANK", "LAPLA_LAUNCHER", "DS_ACCELERATOR"):
         env.pop(k, None)
-    proc = subprocess.run([sys.executable, "-m", "lapla.launch", "--local_rank=1", "--worker", "s.py", "--x"],
-                          cwd=tmp_path, env=env, capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "lapla.launch", "--local_rank=1", "--worker", "s.py", "--x"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 3 and proc.stdout.strip() == "1 ['--x']", proc.stderr
 
 
 def test_sbatch_script():
     from lapla.launch import sbatch_script
 
-    base = _base(launcher="slurm", device="cuda", launch={"nnodes": 2, "master_port": 29600, "slurm": {
-        "partition": "gpu", "account": "proj", "time": "02:00:00", "extra": ["--exclusive"]}})
-    text = sbatch_script(base, "cuda", 8, "pipeline/finetune.py", ["--variant", "ar_tokens"], python="py",
-                         stage="finetune_ar_tokens")
-    for line in ("#SBATCH --nodes=2", "#SBATCH --ntasks-per-node=1", "#SBATCH --gres=gpu:8",
-                 "#SBATCH --partition=gpu", "#SBATCH --account=proj", "#SBATCH --time=02:00:00",
-                 "#SBATCH --exclusive", "#SBATCH --output=reports/finetune_ar_tokens/slurm-%j.out",
-                 "export DS_ACCELERATOR=cuda", "export LAPLA_DIST_BACKEND=nccl", "export LAPLA_LAUNCHER=slurm"):
+    base = _base(
+        launcher="slurm",
+        device="cuda",
+        launch={
+            "nnodes": 2,
+            "master_port": 29600,
+            "slurm": {"partition": "gpu", "account": "proj", "time": "02:00:00", "extra": ["--exclusive"]},
+        },
+    )
+    text = sbatch_script(
+        base, "cuda", 8, "pipeline/finetune.py", ["--variant", "ar_tokens"], python="py", stage="finetune_ar_tokens"
+    )
+    for line in (
+        "#SBATCH --nodes=2",
+        "#SBATCH --ntasks-per-node=1",
+        "#SBATCH --gres=gpu:8",
+        "#SBATCH --partition=gpu",
+        "#SBATCH --account=proj",
+        "#SBATCH --time=02:00:00",
+        "#SBATCH --exclusive",
+        "#SBATCH --output=reports/finetune_ar_tokens/slurm-%j.out",
+        "export DS_ACCELERATOR=cuda",
+        "export LAPLA_DIST_BACKEND=nccl",
+        "export LAPLA_LAUNCHER=slurm",
+    ):
         assert line in text.splitlines(), (line, text)
     srun = text.splitlines()[-1]
     assert srun.startswith("srun --kill-on-bad-exit=1 bash -c ")
@@ -189,17 +254,25 @@ def test_slurm_waits_and_fails_with_the_job(tmp_path, exit_code):
     params["base"].update(launcher="slurm", launch={"master_port": 29000 + exit_code * 7 + os.getpid() % 500})
     params["vla"]["devices"] = 1
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    (tmp_path / "job.py").write_text("import os, sys\nopen('ran-rank-' + os.environ['RANK'], 'w').write("
-                                     "os.environ['LAPLA_LAUNCHER'])\n"
-                                     f"sys.exit({exit_code})\n")
+    (tmp_path / "job.py").write_text(
+        "import os, sys\nopen('ran-rank-' + os.environ['RANK'], 'w').write("
+        "os.environ['LAPLA_LAUNCHER'])\n"
+        f"sys.exit({exit_code})\n"
+    )
     log = tmp_path / "slurm.log"
     _fake_slurm(tmp_path / "bin", log)
     env = venv_env(OMP_NUM_THREADS="1")
     env["PATH"] = f"{tmp_path / 'bin'}{os.pathsep}{env['PATH']}"
     for k in ("MASTER_ADDR", "MASTER_PORT", "NODE_RANK", "RANK", "LOCAL_RANK", "WORLD_SIZE"):
         env.pop(k, None)
-    proc = subprocess.run([sys.executable, "-m", "lapla.launch", "job.py"], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "lapla.launch", "job.py"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert (proc.returncode == 0) == (exit_code == 0), proc.stderr[-3000:]  # torchrun exits 1 on a failed rank
     calls = log.read_text().splitlines()
     assert calls[0] == "sbatch --wait reports/job/slurm.sbatch" and calls[1].startswith("srun --kill-on-bad-exit=1")
@@ -214,8 +287,13 @@ def test_dry_run_prints_the_command(tmp_path):
     params["vla"]["devices"] = 2
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     (tmp_path / "s.py").write_text("raise SystemExit('must not run')\n")
-    proc = subprocess.run([sys.executable, "-m", "lapla.launch", "--dry-run", "s.py"], cwd=tmp_path, env=venv_env(),
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "lapla.launch", "--dry-run", "s.py"],
+        cwd=tmp_path,
+        env=venv_env(),
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "torch.distributed.run --nnodes=1 --nproc_per_node=2" in proc.stdout and "DS_ACCELERATOR=cpu" in proc.stdout
 
@@ -223,8 +301,17 @@ def test_dry_run_prints_the_command(tmp_path):
 def test_ranks_from_the_environment(monkeypatch):
     from lapla.distributed import env as denv
 
-    for k in ("RANK", "LOCAL_RANK", "WORLD_SIZE", "LOCAL_WORLD_SIZE", "NODE_RANK", "LAPLA_LAUNCHER",
-              "TORCHELASTIC_RUN_ID", "LOCAL_SIZE", "LAPLA_DIST_BACKEND"):
+    for k in (
+        "RANK",
+        "LOCAL_RANK",
+        "WORLD_SIZE",
+        "LOCAL_WORLD_SIZE",
+        "NODE_RANK",
+        "LAPLA_LAUNCHER",
+        "TORCHELASTIC_RUN_ID",
+        "LOCAL_SIZE",
+        "LAPLA_DIST_BACKEND",
+    ):
         monkeypatch.delenv(k, raising=False)
     assert denv.global_rank() == 0 and denv.world_size() == 1 and not denv.launched_externally()
     assert denv.processes(3) == (3, 1)

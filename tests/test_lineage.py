@@ -22,7 +22,7 @@ from mlflow_store import fresh_store
 
 from lapla.tracking import lineage, pipeline
 
-STAGE_SCRIPT = '''
+STAGE_SCRIPT = """
 import sys
 from pathlib import Path
 import yaml
@@ -43,9 +43,9 @@ with stage_run(name, base, {"toy": raw["toy"]}):
         total = sum(int(x) for x in Path("data/out/numbers.txt").read_text().split())
         Path("models").mkdir(exist_ok=True)
         Path("models/result.txt").write_text(f"{raw['toy']['label']} {total}\\n")
-'''
+"""
 
-DVC_YAML = '''
+DVC_YAML = """
 stages:
   make:
     cmd: python stage.py make
@@ -63,15 +63,16 @@ stages:
     metrics:
       - reports/use/mlflow_run.json:
           cache: false
-'''
+"""
 
 
 pytestmark = pytest.mark.slow  # real DVC runs (the units at the end take a second)
 
 
 def dvc(repo, *args, timeout=300):
-    proc = subprocess.run(["dvc", *args], cwd=repo["root"], env=repo["env"], capture_output=True, text=True,
-                          timeout=timeout)
+    proc = subprocess.run(
+        ["dvc", *args], cwd=repo["root"], env=repo["env"], capture_output=True, text=True, timeout=timeout
+    )
     if proc.returncode != 0:
         pytest.fail(f"dvc {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
     return proc.stdout + proc.stderr
@@ -108,8 +109,14 @@ def repo(tmp_path_factory):
     write_params(root)
     fresh_store(root)
     env = venv_env(OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true", DVC_NO_ANALYTICS="1")
-    for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "DVC_EXP_NAME", "DVC_EXP_BASELINE_REV", "DVC_STAGE",
-                pipeline.KEY_ENV):
+    for var in (
+        "MLFLOW_TRACKING_URI",
+        "DVC_ROOT",
+        "DVC_EXP_NAME",
+        "DVC_EXP_BASELINE_REV",
+        "DVC_STAGE",
+        pipeline.KEY_ENV,
+    ):
         env.pop(var, None)
     git_commit_all(root, "toy")
     subprocess.run(["dvc", "init", "-q"], cwd=root, env=env, check=True)
@@ -128,7 +135,9 @@ def test_one_parent_with_a_child_per_stage(repo):
     assert tags["lapla.stages_failed"] == "" and parent.info.status == "FINISHED"
     assert tags["lapla.pipeline_command"] == "dvc repro"
     assert parent.data.params["toy.n"] == "5" and parent.data.params["base.experiment"] == "lapla"
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo["root"], capture_output=True, text=True).stdout.strip()
+    commit = subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=repo["root"], capture_output=True, text=True
+    ).stdout.strip()
     for name, run in kids.items():
         assert run.info.status == "FINISHED" and run.info.run_name == name
         assert run.data.tags["lapla.stage"] == name and run.data.tags["mlflow.source.git.commit"] == commit
@@ -164,13 +173,19 @@ def test_datasets_carry_the_dvc_md5(repo):
     kids = children(repo, parent.info.run_id)
 
     def inputs(run):
-        return {(d.dataset.name, d.dataset.digest, d.tags[0].value, d.dataset.source_type)
-                for d in run.inputs.dataset_inputs}
+        return {
+            (d.dataset.name, d.dataset.digest, d.tags[0].value, d.dataset.source_type)
+            for d in run.inputs.dataset_inputs
+        }
 
-    assert inputs(kids["make"]) == {("data_in", md5["data_in"], "dvc.dep", "dvc"),
-                                    ("data/out", md5["data/out"], "dvc.out", "dvc")}
-    assert inputs(kids["use"]) == {("data/out", md5["data/out"], "dvc.dep", "dvc"),
-                                   ("models/result.txt", md5["models/result.txt"], "dvc.out", "dvc")}
+    assert inputs(kids["make"]) == {
+        ("data_in", md5["data_in"], "dvc.dep", "dvc"),
+        ("data/out", md5["data/out"], "dvc.out", "dvc"),
+    }
+    assert inputs(kids["use"]) == {
+        ("data/out", md5["data/out"], "dvc.dep", "dvc"),
+        ("models/result.txt", md5["models/result.txt"], "dvc.out", "dvc"),
+    }
     source = json.loads(kids["use"].inputs.dataset_inputs[0].dataset.source)
     assert set(source) == {"path", "md5", "rev"} and source["rev"] == kids["use"].data.tags["mlflow.source.git.commit"]
 
@@ -191,6 +206,7 @@ def test_cached_stage_is_recorded_on_the_new_parent(repo):
 
 # ------------------------------------------------------------------ units
 
+
 def test_dvc_args():
     assert pipeline.dvc_args(["/venv/bin/python", "/venv/bin/dvc", "repro", "-q"]) == ["repro", "-q"]
     assert pipeline.dvc_args(["dvc", "exp", "run"]) == ["exp", "run"]
@@ -209,8 +225,11 @@ def test_pipeline_key(monkeypatch):
 
 
 def test_params_hash_and_mismatches():
-    entry = {"deps": [{"path": "a", "md5": "1" * 32}], "outs": [{"path": "o", "md5": "2" * 32 + ".dir"}],
-             "params": {"params.yaml": {"x.y": 1, "z": {"b": [1, 2], "a": 0.5}}}}
+    entry = {
+        "deps": [{"path": "a", "md5": "1" * 32}],
+        "outs": [{"path": "o", "md5": "2" * 32 + ".dir"}],
+        "params": {"params.yaml": {"x.y": 1, "z": {"b": [1, 2], "a": 0.5}}},
+    }
     same = {"params.yaml": {"z": {"a": 0.5, "b": [1, 2]}, "x.y": 1}}
     assert lineage.params_sha256(same) == lineage.params_sha256(entry["params"])
     assert lineage.params_sha256({"params.yaml": {"x.y": 2}}) != lineage.params_sha256({"params.yaml": {"x.y": 1}})

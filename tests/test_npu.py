@@ -52,7 +52,7 @@ sys.modules["torch.npu"] = npu
 __version__ = "2.13.0"
 '''
 
-CHECKS = r'''
+CHECKS = r"""
 import json, os, sys
 import torch
 import lightning as L
@@ -110,7 +110,7 @@ from lapla.distributed.npu import mixed_precision_plugins
 p, plugins = mixed_precision_plugins("bf16-mixed", ddp)
 out["amp"] = [p, [type(x).__name__ for x in plugins], [x.device for x in plugins]]
 print("RESULT " + json.dumps(out))
-'''
+"""
 
 
 @pytest.fixture(scope="module")
@@ -121,11 +121,12 @@ def with_mock(tmp_path_factory):
     (root / "checks.py").write_text(CHECKS)
     env = venv_env(PYTHONPATH=str(root), OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore", FAKE_NPU_COUNT="4")
     env.pop("DS_ACCELERATOR", None)
-    proc = subprocess.run([sys.executable, str(root / "checks.py")], cwd=root, env=env, capture_output=True,
-                          text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(root / "checks.py")], cwd=root, env=env, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr[-5000:]
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
-    return json.loads(line[len("RESULT "):])
+    return json.loads(line[len("RESULT ") :])
 
 
 def test_accelerator_with_mocked_torch_npu(with_mock):
@@ -205,10 +206,22 @@ def test_memory_monitor_logs_npu_memory(monkeypatch):
             return torch.optim.SGD(self.parameters(), lr=0.1)
 
     logger = Capture()
-    trainer = L.Trainer(accelerator="cpu", devices=1, max_steps=4, logger=logger, callbacks=[NPUMemoryMonitor(2)],
-                        enable_progress_bar=False, enable_checkpointing=False, enable_model_summary=False)
+    trainer = L.Trainer(
+        accelerator="cpu",
+        devices=1,
+        max_steps=4,
+        logger=logger,
+        callbacks=[NPUMemoryMonitor(2)],
+        enable_progress_bar=False,
+        enable_checkpointing=False,
+        enable_model_summary=False,
+    )
     trainer.fit(Tiny(), DataLoader(TensorDataset(torch.randn(8, 2)), batch_size=2))
     npu_rows = [(s, m) for s, m in logger.rows if any(k.startswith("npu/") for k in m)]
     assert [s for s, _ in npu_rows] == [2, 4]
-    assert npu_rows[0][1] == {"npu/0/memory_allocated_mb": 3.0, "npu/0/max_memory_allocated_mb": 5.0,
-                              "npu/0/memory_reserved_mb": 8.0, "npu/0/max_memory_reserved_mb": 9.0}
+    assert npu_rows[0][1] == {
+        "npu/0/memory_allocated_mb": 3.0,
+        "npu/0/max_memory_allocated_mb": 5.0,
+        "npu/0/memory_reserved_mb": 8.0,
+        "npu/0/max_memory_reserved_mb": 9.0,
+    }

@@ -279,6 +279,10 @@ def test_trajectories(dataset):
     assert table.num_rows == 2
     for row, scene in zip(rows, dataset["scenes"]):
         assert (row["trajectory_id"], row["source"], row["split"], row["kind"], row["dt"]) == (
-            f"nuscenes/{scene['name']}", "nuscenes", scene["split"], "driving", 0.5
+            f"nuscenes/{scene['name']}",
+            "nuscenes",
+            scene["split"],
+            "driving",
+            0.5,
         )
         np.testing.assert_allclose(row["poses"], scene["ego_poses"], atol=1e-6)

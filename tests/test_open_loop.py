@@ -205,7 +205,9 @@ def test_both_conventions_on_the_same_per_step_values():
     u, s = out["uniad"], out["stp3"]
     # UniAD: the values at steps 2, 4, 6
     assert [u["l2_1s"], u["l2_2s"], u["l2_3s"], u["l2_avg"]] == pytest.approx([0.3, 0.5, 0.7, 0.5])
-    assert [u["collision_1s"], u["collision_2s"], u["collision_3s"], u["collision_avg"]] == pytest.approx([25, 50, 0, 25])
+    assert [u["collision_1s"], u["collision_2s"], u["collision_3s"], u["collision_avg"]] == pytest.approx(
+        [25, 50, 0, 25]
+    )
     # ST-P3: the means over steps 1..2, 1..4, 1..6
     assert [s["l2_1s"], s["l2_2s"], s["l2_3s"], s["l2_avg"]] == pytest.approx([0.25, 0.35, 0.45, 0.35])
     assert [s["collision_1s"], s["collision_2s"], s["collision_3s"]] == pytest.approx([12.5, 18.75, 100 / 6])
@@ -216,7 +218,9 @@ def test_both_conventions_on_the_same_per_step_values():
 def test_any_collision_option_is_its_own_reduction():
     a = ol.summarize(hand_steps())["any_collision"]
     # samples with a collision within 1 s: A; 2 s: A, B; 3 s: A, B, C (of 4)
-    assert [a["collision_1s"], a["collision_2s"], a["collision_3s"], a["collision_avg"]] == pytest.approx([25, 50, 75, 50])
+    assert [a["collision_1s"], a["collision_2s"], a["collision_3s"], a["collision_avg"]] == pytest.approx(
+        [25, 50, 75, 50]
+    )
     assert set(a) == {"collision_1s", "collision_2s", "collision_3s", "collision_avg"}
 
 
@@ -287,9 +291,15 @@ def test_flatten_metrics_keys_are_stable_and_namespaced():
     res = ol.evaluate(gt + 1.0, gt, np.ones((1, T)), empty_occ(), candidates=np.zeros((1, 2, T, 2)))
     flat = ol.flatten_metrics(res)
     for key in (
-        "open_loop/uniad/l2_1s", "open_loop/uniad/collision_avg", "open_loop/stp3/collision_avg",
-        "open_loop/stp3/l2_3s", "open_loop/any_collision/collision_3s", "open_loop/per_step/l2_t6",
-        "open_loop/num_samples", "open_loop/oracle/uniad/l2_1s", "open_loop/oracle/num_candidates",
+        "open_loop/uniad/l2_1s",
+        "open_loop/uniad/collision_avg",
+        "open_loop/stp3/collision_avg",
+        "open_loop/stp3/l2_3s",
+        "open_loop/any_collision/collision_3s",
+        "open_loop/per_step/l2_t6",
+        "open_loop/num_samples",
+        "open_loop/oracle/uniad/l2_1s",
+        "open_loop/oracle/num_candidates",
     ):
         assert key in flat, key
     assert all(isinstance(v, float) for v in flat.values())
@@ -368,7 +378,9 @@ def test_cli_round_trip(tmp_path):
     out = tmp_path / "sub" / "metrics.json"
     assert metrics_cli.run(src, str(out)) == 0
     result = json.loads(out.read_text())
-    expected = ol.evaluate(arrays["pred_xy"], arrays["gt_xy"], arrays["gt_mask"], arrays["occupancy"], candidates=arrays["candidates"])
+    expected = ol.evaluate(
+        arrays["pred_xy"], arrays["gt_xy"], arrays["gt_mask"], arrays["occupancy"], candidates=arrays["candidates"]
+    )
     assert result == json.loads(json.dumps(expected))
     assert result["uniad"]["l2_1s"] == pytest.approx(0.5)
     assert result["per_step"]["l2"][5] == pytest.approx(0.25)  # sample 1's step 6 is masked

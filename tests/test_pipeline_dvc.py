@@ -23,8 +23,9 @@ STAGE = "extract"
 
 
 def dvc(repo, *args, check=True, timeout=300):
-    proc = subprocess.run(["dvc", *args], cwd=repo["root"], env=repo["env"], capture_output=True, text=True,
-                          timeout=timeout)
+    proc = subprocess.run(
+        ["dvc", *args], cwd=repo["root"], env=repo["env"], capture_output=True, text=True, timeout=timeout
+    )
     if check and proc.returncode != 0:
         pytest.fail(f"dvc {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
     return proc
@@ -33,8 +34,10 @@ def dvc(repo, *args, check=True, timeout=300):
 def runs(root: Path) -> list[tuple]:
     """(run_uuid, status, name) of every stage run (not the pipeline parents) in the project's store."""
     with sqlite3.connect(root / "mlflow.db") as db:
-        return db.execute("SELECT run_uuid, status, name FROM runs WHERE run_uuid NOT IN (SELECT run_uuid FROM tags "
-                          "WHERE key = 'lapla.pipeline_key') ORDER BY start_time").fetchall()
+        return db.execute(
+            "SELECT run_uuid, status, name FROM runs WHERE run_uuid NOT IN (SELECT run_uuid FROM tags "
+            "WHERE key = 'lapla.pipeline_key') ORDER BY start_time"
+        ).fetchall()
 
 
 def parent_runs(root: Path) -> list[str]:
@@ -68,8 +71,14 @@ def repo(tmp_path_factory):
 
 
 def test_code_under_test_is_the_copy(repo):
-    out = subprocess.run(["python", "-c", "import lapla; print(lapla.__file__)"], cwd=repo["root"], env=repo["env"],
-                         capture_output=True, text=True, check=True).stdout.strip()
+    out = subprocess.run(
+        ["python", "-c", "import lapla; print(lapla.__file__)"],
+        cwd=repo["root"],
+        env=repo["env"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
     assert Path(out).resolve() == (repo["root"] / "src" / "lapla" / "__init__.py").resolve()
 
 
@@ -107,8 +116,11 @@ def test_first_repro_parent_and_lineage_match_dvc_lock(repo):
     assert tags["dvc.deps.src/lapla/data"].endswith(".dir")
     assert tags["lapla.params_sha256"] == params_sha256(entry["params"])
     with sqlite3.connect(root / "mlflow.db") as db:  # the dataset the stage wrote, digest = its DVC md5
-        datasets = db.execute("SELECT d.name, d.digest FROM datasets d JOIN inputs i ON i.source_id = d.dataset_uuid "
-                              "WHERE i.destination_id = ?", (record["run_id"],)).fetchall()
+        datasets = db.execute(
+            "SELECT d.name, d.digest FROM datasets d JOIN inputs i ON i.source_id = d.dataset_uuid "
+            "WHERE i.destination_id = ?",
+            (record["run_id"],),
+        ).fetchall()
     assert datasets == [("data/extract", tags["dvc.outs.data/extract"])]
 
 
@@ -163,7 +175,9 @@ def test_exp_run_temp_logs_to_project_store(repo):
         tags = dict(db.execute("SELECT key, value FROM tags WHERE run_uuid = ?", (new[0],)).fetchall())
     assert tags.get("dvc.dvc_exp_name") and tags["lapla.stage"] == "extract"
     with sqlite3.connect(root / "mlflow.db") as db:  # its pipeline run is named after the experiment
-        parent_name = db.execute("SELECT name FROM runs WHERE run_uuid = ?", (tags["mlflow.parentRunId"],)).fetchone()[0]
+        parent_name = db.execute("SELECT name FROM runs WHERE run_uuid = ?", (tags["mlflow.parentRunId"],)).fetchone()[
+            0
+        ]
     assert parent_name == tags["dvc.dvc_exp_name"]
     # `dvc exp show` lists the MLflow run (and its pipeline run) of each experiment
     shown = json.loads(dvc(repo, "exp", "show", "--json").stdout)

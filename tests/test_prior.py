@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 import torch
 from conftest import REPO, repo_params, write_params
-from mlflow.exceptions import MlflowException
 
 from lapla.config import validate_section
 from lapla.data.bev import to_ego_frame, wrap_angle
@@ -68,9 +67,13 @@ def embeds(model) -> list[torch.Tensor]:
 @pytest.fixture(scope="module")
 def corpus() -> train.Corpus:
     rows = list(iter_trajectories(60, STEPS, LAYOUT.dt, seed=0))
-    split = {s: [windows_from_trajectory(np.asarray(r["poses"]), P, F) for r in rows if r["split"] == s]
-             for s in ("train", "val")}
-    return train.Corpus(torch.from_numpy(np.concatenate(split["train"])), torch.from_numpy(np.concatenate(split["val"])))
+    split = {
+        s: [windows_from_trajectory(np.asarray(r["poses"]), P, F) for r in rows if r["split"] == s]
+        for s in ("train", "val")
+    }
+    return train.Corpus(
+        torch.from_numpy(np.concatenate(split["train"])), torch.from_numpy(np.concatenate(split["val"]))
+    )
 
 
 @pytest.fixture(scope="module")
@@ -92,6 +95,7 @@ def frozen_dir(trained, tmp_path_factory) -> Path:
 
 
 # ------------------------------------------------------------------ the model: shapes, method, gradients
+
 
 def test_shapes():
     config = tiny_config()
@@ -199,6 +203,7 @@ def test_dead_codes_are_counted_then_revived_from_the_batch():
 
 # ------------------------------------------------------------------ history window
 
+
 def test_history_window_reaches_back_omega_steps():
     torch.manual_seed(0)
     model = ResidualVQVAE(tiny_config(history_window=4)).eval()
@@ -242,6 +247,7 @@ def test_window_mean_by_hand(window):
 
 # ------------------------------------------------------------------ the continuous-latent path of the VLA
 
+
 def test_frozen_decoder_is_differentiable_in_z(frozen_dir):
     frozen = load_frozen(frozen_dir)
     d = frozen.config.latent_dim
@@ -252,12 +258,13 @@ def test_frozen_decoder_is_differentiable_in_z(frozen_dir):
     out = frozen.decode(z)
     assert out.shape == (7, 3)
     assert not torch.allclose(out, frozen.decode(snapped[0]))  # decode does not snap to the codebooks
-    (out ** 2).sum().backward()
+    (out**2).sum().backward()
     assert z.grad is not None and z.grad.abs().sum() > 0
     assert all(not p.requires_grad and p.grad is None for p in frozen.parameters())
 
 
 # ------------------------------------------------------------------ features
+
 
 def test_features_round_trip_from_the_first_pose():
     g = torch.Generator().manual_seed(3)
@@ -289,6 +296,7 @@ def test_windows_from_trajectory_in_the_current_ego_frame():
 
 # ------------------------------------------------------------------ save -> freeze -> load
 
+
 def test_save_freeze_load_identical(trained, tmp_path):
     model = trained[0].model.eval()
     save_prior(model, tmp_path / "prior")
@@ -309,7 +317,10 @@ def test_save_freeze_load_identical(trained, tmp_path):
     assert on_disk == json.loads(json.dumps(manifest))
     for name in ("model.safetensors", "config.json"):
         assert manifest["files"][name] == hashlib.sha256((tmp_path / "frozen" / name).read_bytes()).hexdigest()
-    assert manifest["artifact_sha256"] == hashlib.sha256(json.dumps(manifest["files"], sort_keys=True).encode()).hexdigest()
+    assert (
+        manifest["artifact_sha256"]
+        == hashlib.sha256(json.dumps(manifest["files"], sort_keys=True).encode()).hexdigest()
+    )
     assert frozen.artifact_sha256 == manifest["artifact_sha256"]
     assert manifest["parameters"] == sum(p.numel() for p in model.parameters())
     # the same weights give the same artifact (the registry de-duplicates on it)
@@ -391,12 +402,15 @@ def _config_unknown_key(c):
 BUILD_BUG = "src/lapla/prior/frozen.py, _build (load_prior, export_frozen, load_frozen): "
 
 
-@pytest.mark.parametrize("edit", [
-    pytest.param(_config_too_many_layers, id="extra-layer"),
-    pytest.param(_config_wider, id="size-mismatch"),
-    pytest.param(_config_unknown_key, id="unknown-key"),
-    pytest.param(None, id="malformed-json"),
-])
+@pytest.mark.parametrize(
+    "edit",
+    [
+        pytest.param(_config_too_many_layers, id="extra-layer"),
+        pytest.param(_config_wider, id="size-mismatch"),
+        pytest.param(_config_unknown_key, id="unknown-key"),
+        pytest.param(None, id="malformed-json"),
+    ],
+)
 def test_config_that_does_not_fit_the_weights_is_refused(edit, frozen_dir, tmp_path):
     """A saved prior (no manifest: load_prior, and export_frozen before it freezes) whose config.json
     does not describe its weights is a PriorArtifactError naming the file."""
@@ -424,6 +438,7 @@ def test_load_prior_roundtrip_is_trainable(frozen_dir):
 
 # ------------------------------------------------------------------ training
 
+
 def test_fit_prior_metrics_and_beats_untrained(trained, corpus):
     module, final, config = trained
     assert {"ade", "fde", "recon_loss", "dead_code_revivals", "train_seconds"} <= set(final)
@@ -447,6 +462,7 @@ def test_fit_prior_metrics_and_beats_untrained(trained, corpus):
 
 
 # ------------------------------------------------------------------ K-Disk
+
 
 @pytest.fixture(scope="module")
 def motions() -> np.ndarray:
@@ -473,8 +489,16 @@ def test_kdisk_tokenize_decode_exact_on_codebook_motions(motions):
     for t in range(12):  # chain by hand
         x, y, h = poses[-1].T
         m = codebook[tokens[:, t]].astype(np.float64)
-        poses.append(np.stack([x + np.cos(h) * m[:, 0] - np.sin(h) * m[:, 1],
-                               y + np.sin(h) * m[:, 0] + np.cos(h) * m[:, 1], wrap_angle(h + m[:, 2])], axis=-1))
+        poses.append(
+            np.stack(
+                [
+                    x + np.cos(h) * m[:, 0] - np.sin(h) * m[:, 1],
+                    y + np.sin(h) * m[:, 0] + np.cos(h) * m[:, 1],
+                    wrap_angle(h + m[:, 2]),
+                ],
+                axis=-1,
+            )
+        )
     trajectory = np.stack(poses, axis=1)  # (3, 13, 3)
     np.testing.assert_allclose(kdisk.local_motions(trajectory), codebook[tokens], atol=1e-9)
     found = kdisk.tokenize(kdisk.local_motions(trajectory), codebook)
@@ -509,9 +533,15 @@ def fake_results(ade_of=None) -> list[dict]:
             sizes = [q.flat_sizes[i]] if method in ("kdisk", "vq") else list(q.residual_sizes[i])
             ade = ade_of(method, i) if ade_of else 0.1 * ranks[method] + 0.01 * i
             truth = [[float(t), float(t) ** 0.5] for t in range(6)]
-            out.append({"method": method, "size_index": i, "codebook_sizes": sizes,
-                        "metrics": {"ade": ade, "fde": 2 * ade, "usage": 90.0 + i},
-                        "spiral": {"truth": truth, "reconstruction": [[x + 0.1, y] for x, y in truth]}})
+            out.append(
+                {
+                    "method": method,
+                    "size_index": i,
+                    "codebook_sizes": sizes,
+                    "metrics": {"ade": ade, "fde": 2 * ade, "usage": 90.0 + i},
+                    "spiral": {"truth": truth, "reconstruction": [[x + 0.1, y] for x, y in truth]},
+                }
+            )
     return out
 
 
@@ -541,9 +571,18 @@ def test_ordering_holds():
     def chain(result):
         return {size: claims["full_chain"] for size, claims in result.items()}
 
-    assert chain(report.ordering_holds(report.table_rows(fake_results()))) == {"size_0": True, "size_1": True, "size_2": True}
-    swapped = fake_results(lambda m, i: {"kdisk": 0.4, "vq": 0.3, "resvq": 0.2, "resvq_hist": 0.1}[m]
-                           if i != 1 else {"kdisk": 0.4, "vq": 0.3, "resvq": 0.1, "resvq_hist": 0.2}[m])
+    assert chain(report.ordering_holds(report.table_rows(fake_results()))) == {
+        "size_0": True,
+        "size_1": True,
+        "size_2": True,
+    }
+    swapped = fake_results(
+        lambda m, i: (
+            {"kdisk": 0.4, "vq": 0.3, "resvq": 0.2, "resvq_hist": 0.1}[m]
+            if i != 1
+            else {"kdisk": 0.4, "vq": 0.3, "resvq": 0.1, "resvq_hist": 0.2}[m]
+        )
+    )
     result = report.ordering_holds(report.table_rows(swapped))
     assert chain(result) == {"size_0": True, "size_1": False, "size_2": True}
     assert result["size_1"] == {"full_chain": False, "residual_beats_flat": True, "history_helps": False}
@@ -559,13 +598,23 @@ def test_spiral_figure_writes_a_png(tmp_path):
 
 # ------------------------------------------------------------------ the freeze stage, end to end
 
+
 def freeze_command(project: Path) -> dict:
     """subprocess arguments of one run of pipeline/freeze.py in ``project``."""
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "DVC_EXP_NAME", "DVC_EXP_BASELINE_REV", "DVC_STAGE")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "DVC_EXP_NAME", "DVC_EXP_BASELINE_REV", "DVC_STAGE")
+    }
     env.update(PYTHONPATH=str(REPO / "src"), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true", DO_NOT_TRACK="true")
-    return dict(args=[sys.executable, str(REPO / "pipeline" / "freeze.py")], cwd=project, env=env,
-                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return dict(
+        args=[sys.executable, str(REPO / "pipeline" / "freeze.py")],
+        cwd=project,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def run_freeze(project: Path) -> subprocess.CompletedProcess:

@@ -35,8 +35,14 @@ def run(root: Path, script: str) -> str:
     env = venv_env(PYTHONPATH=str(REPO / "src"), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true")
     for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "DVC_STAGE"):
         env.pop(var, None)
-    proc = subprocess.run([sys.executable, str(REPO / "pipeline" / script)], cwd=root, env=env, capture_output=True,
-                          text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "pipeline" / script)],
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr[-4000:]
     return proc.stdout
 
@@ -67,8 +73,12 @@ def test_twelve_fits_over_two_processes_equal_fits_in_this_one(tmp_path, monkeyp
     assert log.count("quantizer ") == 12
     record = json.loads((two / "reports" / "quantizers" / "mlflow_run.json").read_text())
     with sqlite3.connect(two / "mlflow.db") as db:
-        children = dict(db.execute("SELECT r.name, t.value FROM runs r JOIN tags t ON t.run_uuid = r.run_uuid "
-                                   "WHERE t.key = 'mlflow.parentRunId'"))
+        children = dict(
+            db.execute(
+                "SELECT r.name, t.value FROM runs r JOIN tags t ON t.run_uuid = r.run_uuid "
+                "WHERE t.key = 'mlflow.parentRunId'"
+            )
+        )
         ade = db.execute("SELECT COUNT(*) FROM metrics WHERE key = 'quantizer/ade'").fetchone()[0]
     assert {k for k, v in children.items() if v == record["run_id"]} == {f"quantizers@{n}" for n in got}
     assert ade == 12

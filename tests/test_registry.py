@@ -10,7 +10,6 @@ The gate tests then add versions with chosen evaluation tags next to v1."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -38,28 +37,64 @@ pytestmark = pytest.mark.slow  # a real `dvc repro` of register + promote, a fre
 
 def open_row(l2_3s: float) -> dict:
     """A row of reports/eval_open/metrics.json as eval_open writes it."""
-    conv = {"collision_1s": 0.0, "collision_2s": 0.0, "collision_3s": 0.0, "collision_avg": 0.0,
-            "l2_1s": l2_3s / 5, "l2_2s": l2_3s / 2, "l2_3s": l2_3s, "l2_avg": l2_3s / 1.8}
+    conv = {
+        "collision_1s": 0.0,
+        "collision_2s": 0.0,
+        "collision_3s": 0.0,
+        "collision_avg": 0.0,
+        "l2_1s": l2_3s / 5,
+        "l2_2s": l2_3s / 2,
+        "l2_3s": l2_3s,
+        "l2_avg": l2_3s / 1.8,
+    }
     per_step = {k: [0.0] * 6 for k in ("collision", "collision_stp3", "gt_collision", "gt_collision_stp3")}
     per_step.update({"l2": [l2_3s * (i + 1) / 6 for i in range(6)], "valid_fraction": [1.0] * 6})
     any_col = {k: 0.0 for k in ("collision_1s", "collision_2s", "collision_3s", "collision_avg")}
-    return {"any_collision": any_col, "num_samples": 51, "per_step": per_step, "stp3": dict(conv), "uniad": dict(conv),
-            "oracle": {"any_collision": any_col, "num_candidates": 4, "num_samples": 51, "per_step": per_step,
-                       "stp3": dict(conv), "uniad": dict(conv)}}
+    return {
+        "any_collision": any_col,
+        "num_samples": 51,
+        "per_step": per_step,
+        "stp3": dict(conv),
+        "uniad": dict(conv),
+        "oracle": {
+            "any_collision": any_col,
+            "num_candidates": 4,
+            "num_samples": 51,
+            "per_step": per_step,
+            "stp3": dict(conv),
+            "uniad": dict(conv),
+        },
+    }
 
 
-def write_evals(root: Path, digest: str, l2_3s: float = 1.5, sr: float = 60.0, fault: float = 5.0,
-                closed_digest: str | None = None) -> None:
+def write_evals(
+    root: Path, digest: str, l2_3s: float = 1.5, sr: float = 60.0, fault: float = 5.0, closed_digest: str | None = None
+) -> None:
     """reports/eval_open/metrics.json and a realistic reports/eval_closed/metrics.json."""
-    ev_open = {"samples": 51, "source": "metadrive", "by_command": {},
-               "planner": {"variant": "M3", "candidates": 4, "digest": digest},
-               "rows": {"LaPla M3 (N=1 plan)": open_row(l2_3s), "constant velocity": open_row(3.1)}}
-    agg = {"success_rate": sr, "fault_collision_rate": fault, "offroad_rate": 3.33, "route_completion": 81.2,
-           "planner_fps": 9.5, "jerk": 1.1, "lateral_acceleration": 0.7}
-    ev_closed = {"planner_digest": closed_digest or digest, "scenarios": 60, "scenario_file_version": 1,
-                 "closed_loop": agg, "rows": {"LaPla M3": agg, "expert (IDM)": {**agg, "success_rate": 95.0,
-                                                                               "planner_fps": None}},
-                 "replan_hz": 2.0}
+    ev_open = {
+        "samples": 51,
+        "source": "metadrive",
+        "by_command": {},
+        "planner": {"variant": "M3", "candidates": 4, "digest": digest},
+        "rows": {"LaPla M3 (N=1 plan)": open_row(l2_3s), "constant velocity": open_row(3.1)},
+    }
+    agg = {
+        "success_rate": sr,
+        "fault_collision_rate": fault,
+        "offroad_rate": 3.33,
+        "route_completion": 81.2,
+        "planner_fps": 9.5,
+        "jerk": 1.1,
+        "lateral_acceleration": 0.7,
+    }
+    ev_closed = {
+        "planner_digest": closed_digest or digest,
+        "scenarios": 60,
+        "scenario_file_version": 1,
+        "closed_loop": agg,
+        "rows": {"LaPla M3": agg, "expert (IDM)": {**agg, "success_rate": 95.0, "planner_fps": None}},
+        "replan_hz": 2.0,
+    }
     for kind, data in (("eval_open", ev_open), ("eval_closed", ev_closed)):
         (root / "reports" / kind).mkdir(parents=True, exist_ok=True)
         (root / "reports" / kind / "metrics.json").write_text(json.dumps(data, indent=1))
@@ -80,16 +115,29 @@ def project(tmp_path_factory):
     digest = artifact_digest(root / "models" / "planner")
     write_evals(root, digest)
     fresh_store(root)
-    env = venv_env(PYTHONPATH=str(root / "src"), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true",
-                   DVC_NO_ANALYTICS="1")
-    for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "DVC_EXP_NAME", "DVC_EXP_BASELINE_REV", "DVC_STAGE",
-                "LAPLA_PIPELINE_KEY"):
+    env = venv_env(
+        PYTHONPATH=str(root / "src"), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true", DVC_NO_ANALYTICS="1"
+    )
+    for var in (
+        "MLFLOW_TRACKING_URI",
+        "DVC_ROOT",
+        "DVC_EXP_NAME",
+        "DVC_EXP_BASELINE_REV",
+        "DVC_STAGE",
+        "LAPLA_PIPELINE_KEY",
+    ):
         env.pop(var, None)
     git_commit_all(root, "code")
     subprocess.run(["dvc", "init", "-q"], cwd=root, env=env, check=True)
     git_commit_all(root, "dvc init")
-    proc = subprocess.run(["dvc", "repro", "--single-item", "register", "promote"], cwd=root, env=env,
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        ["dvc", "repro", "--single-item", "register", "promote"],
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     if proc.returncode != 0:
         pytest.fail(f"dvc repro register promote failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
     uri = f"sqlite:///{root}/mlflow.db"
@@ -129,8 +177,11 @@ def add_version(client, sr=None, fault=5.0, l2=1.5, digest=None, closed_digest=N
     run = client.get_run(v1.run_id)
     model = client.create_logged_model(run.info.experiment_id, name="planner", source_run_id=v1.run_id)
     mlflow.log_metrics(metrics, run_id=v1.run_id, model_id=model.model_id)
-    return str(client.create_model_version(NAME, source=f"models:/{model.model_id}", run_id=v1.run_id, tags=tags,
-                                           model_id=model.model_id).version)
+    return str(
+        client.create_model_version(
+            NAME, source=f"models:/{model.model_id}", run_id=v1.run_id, tags=tags, model_id=model.model_id
+        ).version
+    )
 
 
 def logged_model(client, version):
@@ -144,6 +195,7 @@ def champion(client) -> str:
 
 
 # ------------------------------------------------------------------ the register and promote stages
+
 
 def test_register_stage_creates_candidate_with_lineage(project, client):
     root = project["root"]
@@ -192,9 +244,14 @@ def test_promote_stage_sets_the_first_champion(project, client):
     assert decision["decision"] == "promoted" and decision["promoted"] is True
     assert decision["champion_before"] is None and decision["champion_after"] == 1
     assert decision["reasons"] == ["all gates passed"]
-    assert {c["gate"] for c in decision["checks"]} == {"eval_open_present", "eval_closed_present", "same_artifact",
-                                                       "open_loop_l2_3s", "fault_collision_rate",
-                                                       "success_rate_vs_champion"}
+    assert {c["gate"] for c in decision["checks"]} == {
+        "eval_open_present",
+        "eval_closed_present",
+        "same_artifact",
+        "open_loop_l2_3s",
+        "fault_collision_rate",
+        "success_rate_vs_champion",
+    }
     v1 = client.get_model_version(NAME, "1")
     assert v1.aliases == ["candidate", "champion"] or set(v1.aliases) == {"candidate", "champion"}
     assert v1.tags["lapla.promotion.decision"] == "promoted"
@@ -216,7 +273,7 @@ def test_fresh_process_loads_the_champion(project, client):
     from lapla.tracking.registry import input_example
     from lapla.vla.planner import Planner, resolve_planner
 
-    script = textwrap.dedent('''
+    script = textwrap.dedent("""
         import json
         import mlflow, numpy as np
         from lapla.tracking.registry import input_example
@@ -224,10 +281,11 @@ def test_fresh_process_loads_the_champion(project, client):
         out = model.predict(input_example("models/planner"))
         print(json.dumps({"plan": np.stack(out["plan"][0]).tolist(), "cands": np.stack(out["candidates"][0]).shape,
                           "inputs": [c.name for c in model.metadata.get_input_schema().inputs]}))
-    ''')
+    """)
     env = {**project["env"], "MLFLOW_TRACKING_URI": project["uri"]}
-    proc = subprocess.run([sys.executable, "-c", script], cwd=project["root"], env=env, capture_output=True,
-                          text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", script], cwd=project["root"], env=env, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     got = json.loads(proc.stdout.strip().splitlines()[-1])
     example = input_example(project["root"] / "models" / "planner").iloc[0].to_dict()
@@ -241,6 +299,7 @@ def test_fresh_process_loads_the_champion(project, client):
 
 # ------------------------------------------------------------------ the gate
 
+
 def test_gate_refuses_a_worse_candidate(project, client, tmp_path):
     v = add_version(client, sr=50.0)
     decision = promo.promote(client, NAME, gates(), version=v, decision_path=tmp_path / "d.json")
@@ -249,8 +308,15 @@ def test_gate_refuses_a_worse_candidate(project, client, tmp_path):
     [reason] = decision["reasons"]
     assert "success rate 50.00 % < champion v1's 60.00 %" in reason
     check = next(c for c in decision["checks"] if c["gate"] == "success_rate_vs_champion")
-    assert check == {"gate": "success_rate_vs_champion", "passed": False, "reason": reason, "value": 50.0,
-                     "champion": 60.0, "margin": 0.0, "champion_version": 1}
+    assert check == {
+        "gate": "success_rate_vs_champion",
+        "passed": False,
+        "reason": reason,
+        "value": 50.0,
+        "champion": 60.0,
+        "margin": 0.0,
+        "champion_version": 1,
+    }
     version = client.get_model_version(NAME, v)
     tags = version.tags
     assert tags["lapla.promotion.decision"] == "refused" and tags["lapla.promotion.reasons"] == reason
@@ -274,18 +340,26 @@ def test_gate_refuses_another_artifacts_evaluation(project, client):
     v = add_version(client, sr=90.0, closed_digest="f" * 64)
     decision = promo.promote(client, NAME, gates(), version=v)
     assert decision["decision"] == "refused" and champion(client) == "1"
-    assert decision["reasons"] == [f"the evaluations did not score this artifact: eval_open {project['digest'][:12]}, "
-                                   f"eval_closed ffffffffffff vs artifact {project['digest'][:12]}"]
+    assert decision["reasons"] == [
+        f"the evaluations did not score this artifact: eval_open {project['digest'][:12]}, "
+        f"eval_closed ffffffffffff vs artifact {project['digest'][:12]}"
+    ]
 
 
 def test_gate_refuses_over_the_limits(project, client):
     v = add_version(client, sr=90.0, fault=12.5, l2=3.4)
     decision = promo.promote(client, NAME, gates(), version=v)
     assert decision["decision"] == "refused" and champion(client) == "1"
-    assert decision["reasons"] == ["open-loop L2@3s 3.400 m > limit 3.0 m",
-                                   "fault-collision rate 12.50 % > limit 10.0 %"]
-    assert promo.promote(client, NAME, gates(max_fault_collision_rate=15, max_open_l2_3s=4),
-                         version=v, dry_run=True)["decision"] == "would promote"
+    assert decision["reasons"] == [
+        "open-loop L2@3s 3.400 m > limit 3.0 m",
+        "fault-collision rate 12.50 % > limit 10.0 %",
+    ]
+    assert (
+        promo.promote(client, NAME, gates(max_fault_collision_rate=15, max_open_l2_3s=4), version=v, dry_run=True)[
+            "decision"
+        ]
+        == "would promote"
+    )
 
 
 def test_refusing_the_champion_itself_keeps_the_decision_that_made_it(project, client):
@@ -390,6 +464,7 @@ def test_stale_lock_is_broken_and_live_lock_waits(project, client):
 
 # ------------------------------------------------------------------ lapla promote
 
+
 def test_cli_promote_and_rollback(project, client, capsys):
     from lapla.cli import main
 
@@ -422,6 +497,7 @@ def test_cli_unreachable_server_fails_fast(project, monkeypatch, capsys):
 
 
 # ------------------------------------------------------------------ evaluation files
+
 
 def test_evaluation_files_are_checked(tmp_path):
     write_evals(tmp_path, "d" * 64, l2_3s=1.25, sr=55.0)

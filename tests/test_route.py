@@ -7,8 +7,17 @@ import itertools
 import numpy as np
 import pytest
 
-from lapla.data.route import (COMMAND_AHEAD_M, COMMAND_LATERAL_M, HARNESS_AHEAD_M, ROUTE_POINTS, ROUTE_SPACING_M,
-                              Route, command_from_route, route_points, route_waypoints)
+from lapla.data.route import (
+    COMMAND_AHEAD_M,
+    COMMAND_LATERAL_M,
+    HARNESS_AHEAD_M,
+    ROUTE_POINTS,
+    ROUTE_SPACING_M,
+    Route,
+    command_from_route,
+    route_points,
+    route_waypoints,
+)
 
 
 def arc(radius: float, length: float, left: bool = True, step: float = 1.0) -> np.ndarray:
@@ -43,8 +52,11 @@ def test_turn_gives_its_command_and_bends_the_points(left, expected):
 
 def test_lateral_threshold_at_the_command_distance():
     k = int(round(COMMAND_AHEAD_M / ROUTE_SPACING_M))
-    for lateral, expected in ((COMMAND_LATERAL_M * 0.9, "straight"), (COMMAND_LATERAL_M * 1.2, "left"),
-                              (-COMMAND_LATERAL_M * 1.2, "right")):
+    for lateral, expected in (
+        (COMMAND_LATERAL_M * 0.9, "straight"),
+        (COMMAND_LATERAL_M * 1.2, "left"),
+        (-COMMAND_LATERAL_M * 1.2, "right"),
+    ):
         # a straight line from the ego whose point COMMAND_AHEAD_M ahead sits at `lateral`
         x = np.linspace(1.0, 100.0, 100)
         slope = lateral / COMMAND_AHEAD_M
@@ -132,8 +144,15 @@ def test_extract_labels_equal_what_the_server_derives():
     class P:  # the session only needs the planner's layout and params for this
         from lapla.data.schema import Layout
 
-        layout = Layout(cameras=("CAM_A",), history_frames=1, history_steps=4, future_steps=6, dt=0.5,
-                        image_width=16, image_height=16)
+        layout = Layout(
+            cameras=("CAM_A",),
+            history_frames=1,
+            history_steps=4,
+            future_steps=6,
+            dt=0.5,
+            image_width=16,
+            image_height=16,
+        )
 
         class params:  # noqa: N801
             variant = "M3"
@@ -172,8 +191,17 @@ def test_input_checks_see_a_planner_that_follows_the_route_and_one_that_ignores_
     frames = []
     for lateral in (-8.0, 0.0, 8.0):
         route = np.c_[5.0 * np.arange(1, 13), lateral * (np.arange(1, 13) / 6.0) ** 2].astype(np.float32)
-        frames.append(SimpleNamespace(images=[], ego_history=np.zeros((5, 3)), history_valid=np.ones(5, bool),
-                                      command=1, route=route, route_valid=True, speed=8.0))
+        frames.append(
+            SimpleNamespace(
+                images=[],
+                ego_history=np.zeros((5, 3)),
+                history_valid=np.ones(5, bool),
+                command=1,
+                route=route,
+                route_valid=True,
+                speed=8.0,
+            )
+        )
     for planner, moves in ((Follows(), True), (Ignores(), False)):
         plan = np.stack([planner.plan({"route": f.route, "command": f.command})["plan"][:, :2] for f in frames])
         out = input_checks(planner, frames, plan)

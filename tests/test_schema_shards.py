@@ -82,8 +82,19 @@ def test_read_layout_errors(tmp_path):
 
 def test_read_layout_of_a_trajectory_file_is_a_clear_error(tmp_path):
     path = tmp_path / "bicycle.parquet"
-    write_trajectories(path, [{"trajectory_id": "a", "source": "bicycle", "split": "train", "kind": "straight",
-                               "dt": 0.5, "poses": [[0, 0, 0]]}])
+    write_trajectories(
+        path,
+        [
+            {
+                "trajectory_id": "a",
+                "source": "bicycle",
+                "split": "train",
+                "kind": "straight",
+                "dt": 0.5,
+                "poses": [[0, 0, 0]],
+            }
+        ],
+    )
     with pytest.raises(ValueError, match="not a lapla frame shard"):
         read_layout(path)
 
@@ -154,14 +165,27 @@ def test_partial_read_returns_dicts(tmp_path, frame_factory):
 
 def test_manifest_digest(tmp_path, frame_factory):
     write_split(tmp_path, [frame_factory(step=i) for i in range(3)], frame_factory.layout, shard_frames=2)
-    write_trajectories(tmp_path / "trajectories" / "t.parquet",
-                       [{"trajectory_id": "a", "source": "x", "split": "train", "kind": "k", "dt": 0.5,
-                         "poses": [[0, 0, 0], [1, 0, 0]]}])
+    write_trajectories(
+        tmp_path / "trajectories" / "t.parquet",
+        [
+            {
+                "trajectory_id": "a",
+                "source": "x",
+                "split": "train",
+                "kind": "k",
+                "dt": 0.5,
+                "poses": [[0, 0, 0], [1, 0, 0]],
+            }
+        ],
+    )
     first = write_manifest(tmp_path, {"note": 1})
     on_disk = json.loads((tmp_path / "manifest.json").read_text())
     assert on_disk == first and on_disk["note"] == 1
-    assert set(first["files"]) == {"frames/train/shard-00000.parquet", "frames/train/shard-00001.parquet",
-                                   "trajectories/t.parquet"}
+    assert set(first["files"]) == {
+        "frames/train/shard-00000.parquet",
+        "frames/train/shard-00001.parquet",
+        "trajectories/t.parquet",
+    }
     again = write_manifest(tmp_path, {"note": 2})  # info does not enter the digest
     assert again["dataset_digest"] == first["dataset_digest"]
     path = tmp_path / "frames/train/shard-00001.parquet"
@@ -178,8 +202,17 @@ def test_manifest_digest(tmp_path, frame_factory):
 
 
 def test_trajectories_round_trip(tmp_path):
-    rows = [{"trajectory_id": f"t{i}", "source": "bicycle", "split": "train", "kind": "straight", "dt": 0.5,
-             "poses": [[float(i), 0.0, 0.0]] * 3} for i in range(3)]
+    rows = [
+        {
+            "trajectory_id": f"t{i}",
+            "source": "bicycle",
+            "split": "train",
+            "kind": "straight",
+            "dt": 0.5,
+            "poses": [[float(i), 0.0, 0.0]] * 3,
+        }
+        for i in range(3)
+    ]
     assert write_trajectories(tmp_path / "t.parquet", rows) == 3
     table = pq.read_table(tmp_path / "t.parquet")
     assert table.schema.equals(TRAJECTORY_SCHEMA) and table.column("poses").to_pylist()[2][0] == [2.0, 0.0, 0.0]

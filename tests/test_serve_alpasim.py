@@ -16,8 +16,9 @@ from concurrent.futures import ThreadPoolExecutor
 import grpc
 import numpy as np
 import pytest
-
 from conftest import FrameFactory
+from test_vla_common import tiny_planner
+
 from lapla.data.camera_rig import CameraSpec
 from lapla.data.images import encode_png
 from lapla.data.schema import Layout
@@ -25,23 +26,42 @@ from lapla.serve.cameras import ALPASIM_CAMERAS, ViewAdapter, parse_camera_map, 
 from lapla.serve.client import DriverClient, ServerProcess
 from lapla.serve.proto import common_pb2, egodriver_pb2, egodriver_pb2_grpc
 from lapla.serve.session import CameraInfo, cameras_from_layout
-from test_vla_common import tiny_planner
 
 T0 = 5_000_000
 DT_US = 500_000
 ROLES = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK")
 # AlpaSim's rig (ids, horizontal fov, yaw of the optical axis), at a test-sized 192 x 120 px.
-NVIDIA_RIG = {"camera_front_wide_120fov": (120, 0), "camera_cross_left_120fov": (120, 60),
-              "camera_cross_right_120fov": (120, -60), "camera_rear_left_70fov": (70, 160),
-              "camera_rear_right_70fov": (70, -160), "camera_front_tele_30fov": (30, 0)}
+NVIDIA_RIG = {
+    "camera_front_wide_120fov": (120, 0),
+    "camera_cross_left_120fov": (120, 60),
+    "camera_cross_right_120fov": (120, -60),
+    "camera_rear_left_70fov": (70, 160),
+    "camera_rear_right_70fov": (70, -160),
+    "camera_front_tele_30fov": (30, 0),
+}
 W, H = 192, 120
 
 
 def rig_layout() -> Layout:
-    specs = [CameraSpec(name, 16, 16, fov, 0.0, 0.0, 1.5, yaw, 12.0) for name, fov, yaw in
-             (("CAM_FRONT", 70, 0), ("CAM_FRONT_LEFT", 70, 55), ("CAM_FRONT_RIGHT", 70, -55), ("CAM_BACK", 90, 180))]
-    return Layout(cameras=ROLES, history_frames=1, history_steps=4, future_steps=6, dt=0.5, image_width=16,
-                  image_height=16, rig={s.name: s.to_dict() for s in specs})
+    specs = [
+        CameraSpec(name, 16, 16, fov, 0.0, 0.0, 1.5, yaw, 12.0)
+        for name, fov, yaw in (
+            ("CAM_FRONT", 70, 0),
+            ("CAM_FRONT_LEFT", 70, 55),
+            ("CAM_FRONT_RIGHT", 70, -55),
+            ("CAM_BACK", 90, 180),
+        )
+    ]
+    return Layout(
+        cameras=ROLES,
+        history_frames=1,
+        history_steps=4,
+        future_steps=6,
+        dt=0.5,
+        image_width=16,
+        image_height=16,
+        rig={s.name: s.to_dict() for s in specs},
+    )
 
 
 @pytest.fixture(scope="module")
@@ -63,17 +83,30 @@ def quat_of_axis_yaw(yaw_deg: float) -> tuple[float, float, float, float]:
 def alpasim_camera(logical_id: str, ftheta: bool = False):
     fov, yaw = NVIDIA_RIG[logical_id]
     f = (W / 2) / math.tan(math.radians(fov) / 2)
-    spec = egodriver_pb2.CameraSpec(logical_id=logical_id, resolution_w=W, resolution_h=H,
-                                    shutter_type=egodriver_pb2.ROLLING_TOP_TO_BOTTOM,
-                                    temporary_camera_spec="deprecated text AlpaSim still fills")
+    spec = egodriver_pb2.CameraSpec(
+        logical_id=logical_id,
+        resolution_w=W,
+        resolution_h=H,
+        shutter_type=egodriver_pb2.ROLLING_TOP_TO_BOTTOM,
+        temporary_camera_spec="deprecated text AlpaSim still fills",
+    )
     if ftheta:  # equidistant f-theta: angle = r / f_eq, with the same edge angle
         f_eq = (W / 2) / math.radians(fov / 2)
-        spec.ftheta_param.CopyFrom(egodriver_pb2.FthetaCameraParam(
-            principal_point_x=W / 2, principal_point_y=H / 2, reference_poly=1,
-            pixeldist_to_angle_poly=[0.0, 1.0 / f_eq], angle_to_pixeldist_poly=[0.0, f_eq]))
+        spec.ftheta_param.CopyFrom(
+            egodriver_pb2.FthetaCameraParam(
+                principal_point_x=W / 2,
+                principal_point_y=H / 2,
+                reference_poly=1,
+                pixeldist_to_angle_poly=[0.0, 1.0 / f_eq],
+                angle_to_pixeldist_poly=[0.0, f_eq],
+            )
+        )
     else:
-        spec.opencv_pinhole_param.CopyFrom(egodriver_pb2.OpenCVPinholeCameraParam(
-            focal_length_x=f, focal_length_y=f, principal_point_x=W / 2, principal_point_y=H / 2))
+        spec.opencv_pinhole_param.CopyFrom(
+            egodriver_pb2.OpenCVPinholeCameraParam(
+                focal_length_x=f, focal_length_y=f, principal_point_x=W / 2, principal_point_y=H / 2
+            )
+        )
     spec.bivariate_windshield_model_param.horizontal_poly.extend([0.0, 1.0])
     w, x, y, z = quat_of_axis_yaw(yaw)
     pose = common_pb2.Pose(vec=common_pb2.Vec3(x=1.5, z=1.4), quat=common_pb2.Quat(w=w, x=x, y=y, z=z))
@@ -83,7 +116,8 @@ def alpasim_camera(logical_id: str, ftheta: bool = False):
 def start(stub, uuid: str, ids, ftheta_front: bool = False):
     req = egodriver_pb2.DriveSessionRequest(session_uuid=uuid, random_seed=3)
     req.rollout_spec.vehicle.available_cameras.extend(
-        alpasim_camera(i, ftheta=ftheta_front and i == "camera_front_wide_120fov") for i in ids)
+        alpasim_camera(i, ftheta=ftheta_front and i == "camera_front_wide_120fov") for i in ids
+    )
     return stub.start_session(req)
 
 
@@ -120,6 +154,7 @@ def client(server):
 
 # ---------------------------------------------------------------- the camera map and resampling
 
+
 def test_the_nvidia_rig_is_mapped_and_resampled(client):
     ids = list(NVIDIA_RIG)  # no camera_rear_wide_120fov: the back view comes from a 70-degree corner camera
     start(client.stub, "nv", ids, ftheta_front=True)
@@ -130,8 +165,11 @@ def test_the_nvidia_rig_is_mapped_and_resampled(client):
     assert r.ready, r.reason
     cams = r.debug["cameras"]
     assert {role: cams[role]["camera"] for role in ROLES} == {
-        "CAM_FRONT": "camera_front_wide_120fov", "CAM_FRONT_LEFT": "camera_cross_left_120fov",
-        "CAM_FRONT_RIGHT": "camera_cross_right_120fov", "CAM_BACK": "camera_rear_left_70fov"}
+        "CAM_FRONT": "camera_front_wide_120fov",
+        "CAM_FRONT_LEFT": "camera_cross_left_120fov",
+        "CAM_FRONT_RIGHT": "camera_cross_right_120fov",
+        "CAM_BACK": "camera_rear_left_70fov",
+    }
     front, back = cams["CAM_FRONT"], cams["CAM_BACK"]
     assert front["projection"] == "ftheta" and front["resample"] == "crop+resize" and "not rectified" in front["note"]
     assert back["resample"] == "crop+pad+resize" and back["covered"] < 0.85  # 70 of the planner's 90 degrees
@@ -146,9 +184,14 @@ def test_a_missing_view_is_refused_by_name_or_black_when_allowed(client, planner
         start(client.stub, "three", three)
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     assert "CAM_BACK" in e.value.details() and "camera_cross_right_120fov" in e.value.details()
-    with ServerProcess(planner_dir, port=0, extra_args=["--allow-missing-cameras", "--camera-map",
-                                                        "CAM_FRONT=camera_front_tele_30fov"]) as srv, \
-            DriverClient(srv, timeout_s=30.0) as c:
+    with (
+        ServerProcess(
+            planner_dir,
+            port=0,
+            extra_args=["--allow-missing-cameras", "--camera-map", "CAM_FRONT=camera_front_tele_30fov"],
+        ) as srv,
+        DriverClient(srv, timeout_s=30.0) as c,
+    ):
         start(c.stub, "three", three + ["camera_front_tele_30fov"])
         for k in (0, 1):
             upload(c, "three", three + ["camera_front_tele_30fov"], k)
@@ -161,8 +204,23 @@ def test_a_missing_view_is_refused_by_name_or_black_when_allowed(client, planner
 
 
 def test_a_bad_camera_map_stops_the_server_with_a_message(planner_dir):
-    out = subprocess.run([sys.executable, "-m", "lapla.cli", "serve", "--planner", str(planner_dir), "--port", "0",
-                          "--camera-map", "CAM_SIDE=camera_x"], capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lapla.cli",
+            "serve",
+            "--planner",
+            str(planner_dir),
+            "--port",
+            "0",
+            "--camera-map",
+            "CAM_SIDE=camera_x",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 2 and "CAM_SIDE" in out.stderr and "CAM_FRONT" in out.stderr
     with pytest.raises(ValueError, match="expected ROLE=ID"):
         parse_camera_map("CAM_FRONT")
@@ -202,6 +260,7 @@ def test_camera_map_resolution_order():
 
 # ---------------------------------------------------------------- routes, uploads, headings, version
 
+
 def test_nan_padded_routes_are_accepted(client):
     ids = list(NVIDIA_RIG)
     start(client.stub, "nan", ids)
@@ -229,7 +288,11 @@ def test_concurrent_out_of_order_uploads_lose_no_frame(client):
     for uuid, order in (("shuffled", jobs), ("ordered", sorted(jobs, key=lambda j: j[2]))):
         start(client.stub, uuid, ids)
         with ThreadPoolExecutor(16 if uuid == "shuffled" else 1) as pool:
-            list(pool.map(lambda j: client.submit_image(uuid, j[0], payload[(j[1], j[2])], j[2] - 30_000, j[2]), order))
+            list(
+                pool.map(
+                    lambda j, u=uuid: client.submit_image(u, j[0], payload[(j[1], j[2])], j[2] - 30_000, j[2]), order
+                )
+            )
         motion(client, uuid, [0, 1, 2, 3, 4])
     a, b = client.drive("shuffled", times[-1]), client.drive("ordered", times[-1])
     assert a.ready and b.ready

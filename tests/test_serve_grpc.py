@@ -14,16 +14,16 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
-from grpc_health.v1 import health_pb2, health_pb2_grpc
-
 from conftest import FrameFactory
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from test_vla_common import tiny_planner
+
 from lapla.data.bev import to_ego_frame
 from lapla.data.images import encode_png
 from lapla.serve.client import DriverClient, ServerProcess
 from lapla.serve.proto import API_VERSION, common_pb2, egodriver_pb2, egodriver_pb2_grpc
 from lapla.serve.server import SERVICE_NAME, serve, stop
 from lapla.serve.session import CameraInfo, DriveSession, SessionSettings, quat_from_yaw
-from test_vla_common import tiny_planner
 
 T0 = 5_000_000
 DT_US = 500_000
@@ -44,8 +44,15 @@ def planner(planner_dir):
 
 @pytest.fixture(scope="module")
 def server(planner):
-    srv, port = serve(planner, "127.0.0.1", 0, max_workers=8, max_message_bytes=MAX_MESSAGE, max_sessions=64,
-                      settings=SessionSettings(max_image_pixels=64 * 64))
+    srv, port = serve(
+        planner,
+        "127.0.0.1",
+        0,
+        max_workers=8,
+        max_message_bytes=MAX_MESSAGE,
+        max_sessions=64,
+        settings=SessionSettings(max_image_pixels=64 * 64),
+    )
     yield f"127.0.0.1:{port}"
     stop(srv, 1.0)
 
@@ -65,13 +72,16 @@ def client(server):
 
 
 def cameras(planner):
-    return [CameraInfo(c, 16, 16, 11.4, 11.4, 8.0, 8.0, (1.0, 0.0, 1.5, 1.0, 0.0, 0.0, 0.0))
-            for c in planner.layout.cameras]
+    return [
+        CameraInfo(c, 16, 16, 11.4, 11.4, 8.0, 8.0, (1.0, 0.0, 1.5, 1.0, 0.0, 0.0, 0.0)) for c in planner.layout.cameras
+    ]
 
 
 def pngs(planner, value: int) -> dict:
-    return {c: encode_png(np.full((16, 16, 3), (value * 37 + 11 * i) % 256, np.uint8))
-            for i, c in enumerate(planner.layout.cameras)}
+    return {
+        c: encode_png(np.full((16, 16, 3), (value * 37 + 11 * i) % 256, np.uint8))
+        for i, c in enumerate(planner.layout.cameras)
+    }
 
 
 def pose(k: int, offset=(0.0, 0.0), yaw0=0.0):
@@ -109,13 +119,21 @@ def code_of(call) -> grpc.StatusCode:
 
 
 def test_every_rpc_with_the_generated_stub(stub, planner):
-    cams = [egodriver_pb2.AvailableCamera(
-        logical_id=c, rig_to_camera=common_pb2.Pose(vec=common_pb2.Vec3(x=1.0), quat=common_pb2.Quat(w=1.0)),
-        intrinsics=egodriver_pb2.CameraSpec(logical_id=c, resolution_h=16, resolution_w=16,
-                                            opencv_pinhole_param=egodriver_pb2.OpenCVPinholeCameraParam(
-                                                focal_length_x=11.4, focal_length_y=11.4,
-                                                principal_point_x=8, principal_point_y=8)))
-        for c in planner.layout.cameras]
+    cams = [
+        egodriver_pb2.AvailableCamera(
+            logical_id=c,
+            rig_to_camera=common_pb2.Pose(vec=common_pb2.Vec3(x=1.0), quat=common_pb2.Quat(w=1.0)),
+            intrinsics=egodriver_pb2.CameraSpec(
+                logical_id=c,
+                resolution_h=16,
+                resolution_w=16,
+                opencv_pinhole_param=egodriver_pb2.OpenCVPinholeCameraParam(
+                    focal_length_x=11.4, focal_length_y=11.4, principal_point_x=8, principal_point_y=8
+                ),
+            ),
+        )
+        for c in planner.layout.cameras
+    ]
     req = egodriver_pb2.DriveSessionRequest(session_uuid="rpc-1", random_seed=7)
     req.debug_info.scene_id = "s0"
     req.rollout_spec.vehicle.available_cameras.extend(cams)
@@ -132,20 +150,46 @@ def test_every_rpc_with_the_generated_stub(stub, planner):
     for k in range(2):
         t = T0 + k * DT_US
         for cam, data in pngs(planner, k).items():
-            stub.submit_image_observation(egodriver_pb2.RolloutCameraImage(
-                session_uuid="rpc-1", camera_image=egodriver_pb2.RolloutCameraImage.CameraImage(
-                    frame_start_us=t - 1000, frame_end_us=t, image_bytes=data, logical_id=cam)))
+            stub.submit_image_observation(
+                egodriver_pb2.RolloutCameraImage(
+                    session_uuid="rpc-1",
+                    camera_image=egodriver_pb2.RolloutCameraImage.CameraImage(
+                        frame_start_us=t - 1000, frame_end_us=t, image_bytes=data, logical_id=cam
+                    ),
+                )
+            )
         w, qx, qy, qz = quat_from_yaw(yaw)
-        traj = common_pb2.Trajectory(poses=[common_pb2.PoseAtTime(
-            timestamp_us=t, pose=common_pb2.Pose(vec=common_pb2.Vec3(x=50.0 + 3 * k * np.cos(yaw), y=-7.0 + 3 * k * np.sin(yaw), z=0.3),
-                                                 quat=common_pb2.Quat(w=w, x=qx, y=qy, z=qz)))])
-        stub.submit_egomotion_observation(egodriver_pb2.RolloutEgoTrajectory(
-            session_uuid="rpc-1", trajectory=traj,
-            dynamic_states=[common_pb2.DynamicState(linear_velocity=common_pb2.Vec3(x=6.0))]))
-        stub.submit_route(egodriver_pb2.RouteRequest(session_uuid="rpc-1", route=egodriver_pb2.Route(
-            timestamp_us=t, waypoints=[common_pb2.Vec3(x=3.0), common_pb2.Vec3(x=8.0, y=4.0)])))
-        stub.submit_recording_ground_truth(egodriver_pb2.GroundTruthRequest(
-            session_uuid="rpc-1", ground_truth=egodriver_pb2.GroundTruth(timestamp_us=t, trajectory=traj)))
+        traj = common_pb2.Trajectory(
+            poses=[
+                common_pb2.PoseAtTime(
+                    timestamp_us=t,
+                    pose=common_pb2.Pose(
+                        vec=common_pb2.Vec3(x=50.0 + 3 * k * np.cos(yaw), y=-7.0 + 3 * k * np.sin(yaw), z=0.3),
+                        quat=common_pb2.Quat(w=w, x=qx, y=qy, z=qz),
+                    ),
+                )
+            ]
+        )
+        stub.submit_egomotion_observation(
+            egodriver_pb2.RolloutEgoTrajectory(
+                session_uuid="rpc-1",
+                trajectory=traj,
+                dynamic_states=[common_pb2.DynamicState(linear_velocity=common_pb2.Vec3(x=6.0))],
+            )
+        )
+        stub.submit_route(
+            egodriver_pb2.RouteRequest(
+                session_uuid="rpc-1",
+                route=egodriver_pb2.Route(
+                    timestamp_us=t, waypoints=[common_pb2.Vec3(x=3.0), common_pb2.Vec3(x=8.0, y=4.0)]
+                ),
+            )
+        )
+        stub.submit_recording_ground_truth(
+            egodriver_pb2.GroundTruthRequest(
+                session_uuid="rpc-1", ground_truth=egodriver_pb2.GroundTruth(timestamp_us=t, trajectory=traj)
+            )
+        )
 
     now = T0 + DT_US
     resp = drive(now)
@@ -154,10 +198,12 @@ def test_every_rpc_with_the_generated_stub(stub, planner):
     assert len(poses) == 1 + steps
     assert [p.timestamp_us for p in poses] == [now + k * DT_US for k in range(steps + 1)]
     first = poses[0].pose
-    assert (first.vec.x, first.vec.y, first.vec.z) == pytest.approx((50.0 + 3 * np.cos(yaw), -7.0 + 3 * np.sin(yaw), 0.3), abs=1e-4)
+    assert (first.vec.x, first.vec.y, first.vec.z) == pytest.approx(
+        (50.0 + 3 * np.cos(yaw), -7.0 + 3 * np.sin(yaw), 0.3), abs=1e-4
+    )
     for p in poses:
         q = p.pose.quat
-        assert q.w ** 2 + q.z ** 2 == pytest.approx(1.0, abs=1e-6) and q.x == q.y == 0.0
+        assert q.w**2 + q.z**2 == pytest.approx(1.0, abs=1e-6) and q.x == q.y == 0.0
     info = json.loads(resp.debug_info.unstructured_debug_info)
     assert info["ready"] and info["command"] == "left" and info["plan_s"] > 0 and info["time_query_us"] == now + 100_000
     assert len(resp.debug_info.sampled_trajectories) == planner.params.candidates
@@ -172,13 +218,21 @@ def test_every_rpc_with_the_generated_stub(stub, planner):
         local.add_egomotion([(t, 50.0 + 3 * k * np.cos(yaw), -7.0 + 3 * k * np.sin(yaw), 0.3, yaw)])
         local.set_route([(3.0, 0, 0), (8.0, 4.0, 0)], t)
     expected = local.drive(now).poses
-    got = np.array([(p.timestamp_us, p.pose.vec.x, p.pose.vec.y, 2 * np.arctan2(p.pose.quat.z, p.pose.quat.w)) for p in poses])
+    got = np.array(
+        [(p.timestamp_us, p.pose.vec.x, p.pose.vec.y, 2 * np.arctan2(p.pose.quat.z, p.pose.quat.w)) for p in poses]
+    )
     np.testing.assert_allclose(got, expected, atol=1e-3)
 
     version = stub.get_version(common_pb2.Empty())
     assert version.version_id.startswith("lapla ") and "planner M3" in version.version_id
-    assert (version.grpc_api_version.major, version.grpc_api_version.minor, version.grpc_api_version.patch) == API_VERSION
-    assert isinstance(stub.close_session(egodriver_pb2.DriveSessionCloseRequest(session_uuid="rpc-1")), common_pb2.Empty)
+    assert (
+        version.grpc_api_version.major,
+        version.grpc_api_version.minor,
+        version.grpc_api_version.patch,
+    ) == API_VERSION
+    assert isinstance(
+        stub.close_session(egodriver_pb2.DriveSessionCloseRequest(session_uuid="rpc-1")), common_pb2.Empty
+    )
     assert code_of(lambda: drive(now)) == grpc.StatusCode.NOT_FOUND
     assert code_of(lambda: stub.shut_down(common_pb2.Empty())) == grpc.StatusCode.PERMISSION_DENIED
 
@@ -206,51 +260,118 @@ def test_bad_requests_get_status_codes_and_the_server_stays_up(client, stub, pla
     client.drive("bad", T0 + 10)
     big = np.random.default_rng(0).integers(0, 256, (100, 100, 3), dtype=np.uint8)
     huge = np.random.default_rng(1).integers(0, 256, (300, 300, 3), dtype=np.uint8)  # ~270 KB PNG
-    zero_quat = egodriver_pb2.RolloutEgoTrajectory(session_uuid="bad", trajectory=common_pb2.Trajectory(
-        poses=[common_pb2.PoseAtTime(timestamp_us=T0 + 20, pose=common_pb2.Pose())]))
+    zero_quat = egodriver_pb2.RolloutEgoTrajectory(
+        session_uuid="bad",
+        trajectory=common_pb2.Trajectory(poses=[common_pb2.PoseAtTime(timestamp_us=T0 + 20, pose=common_pb2.Pose())]),
+    )
     cases = {
-        "unknown session: image": (lambda: client.submit_images("nope", {"CAM_A": png}, 0, 1), grpc.StatusCode.NOT_FOUND),
-        "unknown session: egomotion": (lambda: client.submit_egomotion("nope", [(0, 0, 0, 0, 0)]), grpc.StatusCode.NOT_FOUND),
+        "unknown session: image": (
+            lambda: client.submit_images("nope", {"CAM_A": png}, 0, 1),
+            grpc.StatusCode.NOT_FOUND,
+        ),
+        "unknown session: egomotion": (
+            lambda: client.submit_egomotion("nope", [(0, 0, 0, 0, 0)]),
+            grpc.StatusCode.NOT_FOUND,
+        ),
         "unknown session: route": (lambda: client.submit_route("nope", np.zeros((1, 3)), 0), grpc.StatusCode.NOT_FOUND),
-        "unknown session: ground truth": (lambda: client.submit_ground_truth("nope", np.zeros((1, 4)), 0), grpc.StatusCode.NOT_FOUND),
+        "unknown session: ground truth": (
+            lambda: client.submit_ground_truth("nope", np.zeros((1, 4)), 0),
+            grpc.StatusCode.NOT_FOUND,
+        ),
         "unknown session: drive": (lambda: client.drive("nope", 0), grpc.StatusCode.NOT_FOUND),
         "unknown session: close": (lambda: client.close_session("nope"), grpc.StatusCode.NOT_FOUND),
-        "session already open": (lambda: client.start_session("bad", cameras=cameras(planner)), grpc.StatusCode.ALREADY_EXISTS),
-        "missing planner camera": (lambda: client.start_session("x", cameras=cameras(planner)[:1]), grpc.StatusCode.INVALID_ARGUMENT),
-        "empty session id": (lambda: client.start_session("", cameras=cameras(planner)), grpc.StatusCode.INVALID_ARGUMENT),
-        "out-of-order frame": (lambda: client.submit_images("bad", {"CAM_A": png}, T0, T0 + 5), grpc.StatusCode.INVALID_ARGUMENT),
-        "out-of-order poses": (lambda: client.submit_egomotion("bad", [(T0 + 5, 0, 0, 0, 0)]), grpc.StatusCode.INVALID_ARGUMENT),
-        "poses not increasing": (lambda: client.submit_egomotion("bad", [(T0 + 30, 0, 0, 0, 0), (T0 + 29, 0, 0, 0, 0)]),
-                                 grpc.StatusCode.INVALID_ARGUMENT),
-        "out-of-order route": (lambda: client.submit_route("bad", np.zeros((1, 3)), T0 - 1), grpc.StatusCode.INVALID_ARGUMENT),
+        "session already open": (
+            lambda: client.start_session("bad", cameras=cameras(planner)),
+            grpc.StatusCode.ALREADY_EXISTS,
+        ),
+        "missing planner camera": (
+            lambda: client.start_session("x", cameras=cameras(planner)[:1]),
+            grpc.StatusCode.INVALID_ARGUMENT,
+        ),
+        "empty session id": (
+            lambda: client.start_session("", cameras=cameras(planner)),
+            grpc.StatusCode.INVALID_ARGUMENT,
+        ),
+        "out-of-order frame": (
+            lambda: client.submit_images("bad", {"CAM_A": png}, T0, T0 + 5),
+            grpc.StatusCode.INVALID_ARGUMENT,
+        ),
+        "out-of-order poses": (
+            lambda: client.submit_egomotion("bad", [(T0 + 5, 0, 0, 0, 0)]),
+            grpc.StatusCode.INVALID_ARGUMENT,
+        ),
+        "poses not increasing": (
+            lambda: client.submit_egomotion("bad", [(T0 + 30, 0, 0, 0, 0), (T0 + 29, 0, 0, 0, 0)]),
+            grpc.StatusCode.INVALID_ARGUMENT,
+        ),
+        "out-of-order route": (
+            lambda: client.submit_route("bad", np.zeros((1, 3)), T0 - 1),
+            grpc.StatusCode.INVALID_ARGUMENT,
+        ),
         "out-of-order drive": (lambda: client.drive("bad", T0), grpc.StatusCode.INVALID_ARGUMENT),
-        "undecodable image": (lambda: client.submit_images("bad", {"CAM_A": b"\x89PNG garbage"}, T0 + 20, T0 + 30),
-                              grpc.StatusCode.INVALID_ARGUMENT),
-        "empty image": (lambda: client.submit_images("bad", {"CAM_A": b""}, T0 + 20, T0 + 30), grpc.StatusCode.INVALID_ARGUMENT),
-        "wrong camera id": (lambda: client.submit_images("bad", {"CAM_Z": png}, T0 + 20, T0 + 30), grpc.StatusCode.INVALID_ARGUMENT),
+        "undecodable image": (
+            lambda: client.submit_images("bad", {"CAM_A": b"\x89PNG garbage"}, T0 + 20, T0 + 30),
+            grpc.StatusCode.INVALID_ARGUMENT,
+        ),
+        "empty image": (
+            lambda: client.submit_images("bad", {"CAM_A": b""}, T0 + 20, T0 + 30),
+            grpc.StatusCode.INVALID_ARGUMENT,
+        ),
+        "wrong camera id": (
+            lambda: client.submit_images("bad", {"CAM_Z": png}, T0 + 20, T0 + 30),
+            grpc.StatusCode.INVALID_ARGUMENT,
+        ),
         "zero quaternion": (lambda: stub.submit_egomotion_observation(zero_quat), grpc.StatusCode.INVALID_ARGUMENT),
-        "dynamic states not 1:1": (lambda: stub.submit_egomotion_observation(egodriver_pb2.RolloutEgoTrajectory(
-            session_uuid="bad", trajectory=common_pb2.Trajectory(), dynamic_states=[common_pb2.DynamicState()] * 2)),
-            grpc.StatusCode.INVALID_ARGUMENT),
-        "image over the pixel limit": (lambda: client.submit_images("bad", {"CAM_A": big}, T0 + 20, T0 + 30),
-                                       grpc.StatusCode.RESOURCE_EXHAUSTED),
-        "oversized message": (lambda: client.submit_images("bad", {"CAM_A": huge}, T0 + 20, T0 + 30),
-                              grpc.StatusCode.RESOURCE_EXHAUSTED),
+        "dynamic states not 1:1": (
+            lambda: stub.submit_egomotion_observation(
+                egodriver_pb2.RolloutEgoTrajectory(
+                    session_uuid="bad",
+                    trajectory=common_pb2.Trajectory(),
+                    dynamic_states=[common_pb2.DynamicState()] * 2,
+                )
+            ),
+            grpc.StatusCode.INVALID_ARGUMENT,
+        ),
+        "image over the pixel limit": (
+            lambda: client.submit_images("bad", {"CAM_A": big}, T0 + 20, T0 + 30),
+            grpc.StatusCode.RESOURCE_EXHAUSTED,
+        ),
+        "oversized message": (
+            lambda: client.submit_images("bad", {"CAM_A": huge}, T0 + 20, T0 + 30),
+            grpc.StatusCode.RESOURCE_EXHAUSTED,
+        ),
     }
     beyond = 2**64 - 1  # fixed64 on the wire, beyond int64 inside
     vast = CameraInfo("CAM_A", 4294967295, 4294967295, 1.0, 1.0, 0.0, 0.0)
-    cases.update({
-        "frame time beyond int64": (lambda: client.submit_images("bad", {"CAM_A": png}, 0, beyond), grpc.StatusCode.INVALID_ARGUMENT),
-        "pose time beyond int64": (lambda: client.submit_egomotion("bad", [(beyond, 0, 0, 0, 0)]), grpc.StatusCode.INVALID_ARGUMENT),
-        "route time beyond int64": (lambda: client.submit_route("bad", np.zeros((1, 3)), beyond), grpc.StatusCode.INVALID_ARGUMENT),
-        "drive time beyond int64": (lambda: client.drive("bad", beyond), grpc.StatusCode.INVALID_ARGUMENT),
-        "camera of 2^32 - 1 px a side": (lambda: client.start_session("vast", cameras=[vast] + cameras(planner)[1:]),
-                                         grpc.StatusCode.INVALID_ARGUMENT),
-        "decompression bomb header": (lambda: client.submit_images("bad", {"CAM_A": png_header(20_000, 20_000)}, T0 + 20, T0 + 30),
-                                      grpc.StatusCode.RESOURCE_EXHAUSTED),
-        "non-finite velocity": (lambda: client.submit_egomotion("bad", [(T0 + 40, 0, 0, 0, 0)], linear_velocity=(np.nan, 0, 0)),
-                                grpc.StatusCode.INVALID_ARGUMENT),
-    })
+    cases.update(
+        {
+            "frame time beyond int64": (
+                lambda: client.submit_images("bad", {"CAM_A": png}, 0, beyond),
+                grpc.StatusCode.INVALID_ARGUMENT,
+            ),
+            "pose time beyond int64": (
+                lambda: client.submit_egomotion("bad", [(beyond, 0, 0, 0, 0)]),
+                grpc.StatusCode.INVALID_ARGUMENT,
+            ),
+            "route time beyond int64": (
+                lambda: client.submit_route("bad", np.zeros((1, 3)), beyond),
+                grpc.StatusCode.INVALID_ARGUMENT,
+            ),
+            "drive time beyond int64": (lambda: client.drive("bad", beyond), grpc.StatusCode.INVALID_ARGUMENT),
+            "camera of 2^32 - 1 px a side": (
+                lambda: client.start_session("vast", cameras=[vast] + cameras(planner)[1:]),
+                grpc.StatusCode.INVALID_ARGUMENT,
+            ),
+            "decompression bomb header": (
+                lambda: client.submit_images("bad", {"CAM_A": png_header(20_000, 20_000)}, T0 + 20, T0 + 30),
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+            ),
+            "non-finite velocity": (
+                lambda: client.submit_egomotion("bad", [(T0 + 40, 0, 0, 0, 0)], linear_velocity=(np.nan, 0, 0)),
+                grpc.StatusCode.INVALID_ARGUMENT,
+            ),
+        }
+    )
     assert len(encode_png(huge)) > MAX_MESSAGE
     for name, (call, expected) in cases.items():
         assert code_of(call) == expected, name
@@ -295,8 +416,13 @@ def test_health_checking(server):
     with grpc.insecure_channel(server) as channel:
         health = health_pb2_grpc.HealthStub(channel)
         for name in ("", SERVICE_NAME):
-            assert health.Check(health_pb2.HealthCheckRequest(service=name)).status == health_pb2.HealthCheckResponse.SERVING
-        assert code_of(lambda: health.Check(health_pb2.HealthCheckRequest(service="no.Such"))) == grpc.StatusCode.NOT_FOUND
+            assert (
+                health.Check(health_pb2.HealthCheckRequest(service=name)).status
+                == health_pb2.HealthCheckResponse.SERVING
+            )
+        assert (
+            code_of(lambda: health.Check(health_pb2.HealthCheckRequest(service="no.Such"))) == grpc.StatusCode.NOT_FOUND
+        )
 
 
 class SlowPlanner:
@@ -350,9 +476,12 @@ def test_session_limit(planner):
 @pytest.mark.slow
 def test_real_process_serves_and_stops_gracefully_on_sigterm(planner_dir, planner):
     from conftest import venv_env
+
     from lapla.vla.planner import artifact_digest
 
-    with ServerProcess(planner_dir, port=0, env=venv_env(OMP_NUM_THREADS="1"), extra_args=["--log-level", "info"]) as srv:
+    with ServerProcess(
+        planner_dir, port=0, env=venv_env(OMP_NUM_THREADS="1"), extra_args=["--log-level", "info"]
+    ) as srv:
         assert srv.pid and srv.port and srv.stdout_lines == [f"lapla serve: listening on 127.0.0.1:{srv.port}"]
         with DriverClient(srv, timeout_s=30.0) as c:
             assert c.health(SERVICE_NAME) == "SERVING"
@@ -413,7 +542,8 @@ out = planner.plan({{"images": list(frame.images), "ego_history": frame.ego_hist
 assert np.isfinite(out["plan"]).all() and out["plan"].shape[-1] == 3
 print(sorted(m for m in ("lightning", "pytorch_lightning", "deepspeed", "torchmetrics") if m in sys.modules))
 """
-    proc = subprocess.run([sys.executable, "-c", code], env=venv_env(OMP_NUM_THREADS="1"), capture_output=True,
-                          text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], env=venv_env(OMP_NUM_THREADS="1"), capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.strip().splitlines()[-1] == "[]", proc.stdout

@@ -10,13 +10,24 @@ import math
 
 import numpy as np
 import pytest
-
 from conftest import FrameFactory
+
 from lapla.data.bev import to_ego_frame, wrap_angle
 from lapla.data.images import encode_png
-from lapla.serve.session import (CameraInfo, DriveSession, InvalidRequest, LimitExceeded, SessionExists,
-                                 SessionRegistry, SessionSettings, UnknownSession, cameras_from_layout,
-                                 quat_from_yaw, resample_plan, yaw_from_quat)
+from lapla.serve.session import (
+    CameraInfo,
+    DriveSession,
+    InvalidRequest,
+    LimitExceeded,
+    SessionExists,
+    SessionRegistry,
+    SessionSettings,
+    UnknownSession,
+    cameras_from_layout,
+    quat_from_yaw,
+    resample_plan,
+    yaw_from_quat,
+)
 
 DT_US = 500_000
 T0 = 10_000_000
@@ -29,7 +40,7 @@ class RecordingPlanner:
         self.layout = layout
         self.observations = []
         t = np.arange(1, layout.future_steps + 1)
-        self.plan_ego = np.stack([2.0 * t, 0.1 * t ** 2, 0.05 * t], 1).astype(np.float32)
+        self.plan_ego = np.stack([2.0 * t, 0.1 * t**2, 0.05 * t], 1).astype(np.float32)
 
     def plan(self, observation):
         self.observations.append(observation)
@@ -143,8 +154,9 @@ def test_history_and_plan_round_trip_through_the_local_frame(planner):
     back = to_ego_frame(poses[1:, 1:], current)  # inverse transform gives the planner's own output
     np.testing.assert_allclose(back, planner.plan_ego, atol=1e-5)
     assert len(result.candidates) == 2 and all(c.shape == (6, 4) for c in result.candidates)
-    np.testing.assert_allclose(to_ego_frame(result.candidates[1][:, 1:], current)[:, 1], planner.plan_ego[:, 1] + 1,
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        to_ego_frame(result.candidates[1][:, 1:], current)[:, 1], planner.plan_ego[:, 1] + 1, atol=1e-5
+    )
 
 
 def test_output_rate_resamples_the_plan(planner):
@@ -161,7 +173,9 @@ def test_output_rate_resamples_the_plan(planner):
     np.testing.assert_allclose(ego[:, 2], np.arctan2(step[:, 1], step[:, 0]), atol=1e-5)
     assert [c.shape for c in r.candidates] == [(12, 4)] * 2
     np.testing.assert_array_equal(r.candidates[0], r.poses[1:])  # candidate 0 is the plan itself here
-    np.testing.assert_allclose(to_ego_frame(r.candidates[1][1::2, 1:], cur)[:, 1], planner.plan_ego[:, 1] + 1, atol=1e-5)
+    np.testing.assert_allclose(
+        to_ego_frame(r.candidates[1][1::2, 1:], cur)[:, 1], planner.plan_ego[:, 1] + 1, atol=1e-5
+    )
     t, p = resample_plan(planner.plan_ego, 0.5, 2.0)
     np.testing.assert_array_equal(p, planner.plan_ego)
     np.testing.assert_array_equal(t, 0.5 * np.arange(1, 7))
@@ -250,8 +264,16 @@ def test_cameras_from_layout_reads_the_training_rig():
     from lapla.data.schema import Layout
 
     spec = CameraSpec("CAM_L", 128, 96, 90.0, 1.0, 0.5, 1.5, 90.0, 0.0)
-    layout = Layout(cameras=("CAM_L", "CAM_Q"), history_frames=1, history_steps=4, future_steps=6, dt=0.5,
-                    image_width=128, image_height=96, rig={"CAM_L": spec.to_dict()})
+    layout = Layout(
+        cameras=("CAM_L", "CAM_Q"),
+        history_frames=1,
+        history_steps=4,
+        future_steps=6,
+        dt=0.5,
+        image_width=128,
+        image_height=96,
+        rig={"CAM_L": spec.to_dict()},
+    )
     left, other = cameras_from_layout(layout)
     assert (left.width, left.height, left.fx, left.cx, left.cy) == (128, 96, pytest.approx(64.0), 64.0, 48.0)
     from scipy.spatial.transform import Rotation

@@ -49,8 +49,9 @@ def parse(path: Path) -> tuple[list[ast.stmt], dict[str, ast.stmt]]:
     """A module's import-time statements (no ``__main__`` block) and its top-level defs by name."""
     body = ast.parse(path.read_text(), str(path)).body
     main = [n for n in body if isinstance(n, ast.If) and ast.unparse(n.test) == "__name__ == '__main__'"]
-    return [n for n in body if not isinstance(n, DEFS) and n not in main], {n.name: n for n in body
-                                                                          if isinstance(n, DEFS)}
+    return [n for n in body if not isinstance(n, DEFS) and n not in main], {
+        n.name: n for n in body if isinstance(n, DEFS)
+    }
 
 
 def units(module: str, name: str | None, search, project) -> set[tuple[Path, str | None]]:
@@ -82,12 +83,18 @@ def needs(path: Path, name: str | None, search, project) -> set[tuple[Path, str 
             module = ".".join([*head, *filter(None, [node.module])])
             for a in node.names:
                 sub = a.name != "*" and module_file(f"{module}.{a.name}", search)
-                out |= units(f"{module}.{a.name}" if sub else module, "*" if sub or a.name == "*" else a.name,
-                             search, project)
-        if isinstance(node, ast.stmt) and any(getattr(e, "id", getattr(e, "attr", "")) in CONFIG_LOADERS
-                                              for e in own(node)):  # config sections named in a loader's statement
-            out |= {u for e in own(node) if isinstance(e, ast.Constant) and str(e.value).isidentifier()
-                    for u in units(f"lapla.config.{e.value}", "*", search, project)}
+                out |= units(
+                    f"{module}.{a.name}" if sub else module, "*" if sub or a.name == "*" else a.name, search, project
+                )
+        if isinstance(node, ast.stmt) and any(
+            getattr(e, "id", getattr(e, "attr", "")) in CONFIG_LOADERS for e in own(node)
+        ):  # config sections named in a loader's statement
+            out |= {
+                u
+                for e in own(node)
+                if isinstance(e, ast.Constant) and str(e.value).isidentifier()
+                for u in units(f"lapla.config.{e.value}", "*", search, project)
+            }
     return out
 
 
@@ -112,8 +119,10 @@ def reached(entries: list[Path], search=SEARCH, project=PROJECT) -> set[Path]:
 
 
 def has_code(path: Path) -> bool:
-    return path.name != "__init__.py" or any(not (isinstance(n, ast.Expr | ast.Assign) and isinstance(
-        n.value, ast.Constant)) for n in ast.parse(path.read_text()).body)
+    return path.name != "__init__.py" or any(
+        not (isinstance(n, ast.Expr | ast.Assign) and isinstance(n.value, ast.Constant))
+        for n in ast.parse(path.read_text()).body
+    )
 
 
 def stages() -> dict[str, tuple[str, list[str]]]:
@@ -121,8 +130,11 @@ def stages() -> dict[str, tuple[str, list[str]]]:
     params = yaml.safe_load((ROOT / "params.yaml").read_text())
 
     def resolve(text: str, context: dict) -> str:
-        return re.sub(r"\$\{\s*([\w.-]+)\s*\}", lambda m: str(functools.reduce(
-            lambda value, key: value[key], m.group(1).split("."), context)), text)
+        return re.sub(
+            r"\$\{\s*([\w.-]+)\s*\}",
+            lambda m: str(functools.reduce(lambda value, key: value[key], m.group(1).split("."), context)),
+            text,
+        )
 
     out = {}
     for name, stage in yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"].items():
@@ -158,12 +170,16 @@ def test_every_reached_module_is_a_dep():
         entries = entry_points(cmds)
         assert entries, f"{name}: no Python entry point found in {cmds!r}"
         dep_paths = [ROOT / d for d in deps]
-        uncovered = {str(p.relative_to(ROOT)) for p in reached(entries) if has_code(p)
-                     and not any(p == d or d in p.parents for d in dep_paths)}
+        uncovered = {
+            str(p.relative_to(ROOT))
+            for p in reached(entries)
+            if has_code(p) and not any(p == d or d in p.parents for d in dep_paths)
+        }
         if uncovered:  # the items of a foreach/matrix stage share one line
             missing.setdefault(name.split("@")[0], set()).update(uncovered)
     assert not missing, "project files a stage imports but does not list as a dep:\n" + "\n".join(
-        f"  {stage}: {', '.join(sorted(files))}" for stage, files in missing.items())
+        f"  {stage}: {', '.join(sorted(files))}" for stage, files in missing.items()
+    )
 
 
 def test_walker_follows_lazy_imports_of_what_is_used(tmp_path):
@@ -171,8 +187,10 @@ def test_walker_follows_lazy_imports_of_what_is_used(tmp_path):
     (pkg / "sub").mkdir(parents=True)
     (pkg / "__init__.py").write_text('"""docstring only."""\n')
     (pkg / "entry.py").write_text("import os\nfrom pkg.tools import used\n\ndef main():\n    used()\n")
-    (pkg / "tools.py").write_text("def used():\n    helper()\n\ndef helper():\n    from pkg.sub import lazy\n\n"
-                                  "def unused():\n    from pkg import never\n")
+    (pkg / "tools.py").write_text(
+        "def used():\n    helper()\n\ndef helper():\n    from pkg.sub import lazy\n\n"
+        "def unused():\n    from pkg import never\n"
+    )
     (pkg / "sub" / "__init__.py").write_text("")
     (pkg / "sub" / "lazy.py").write_text("from . import relative\n")
     for name in ("sub/relative.py", "never.py"):

@@ -40,8 +40,14 @@ def _project(root: Path, data: Path, prior: Path, launcher: str, devices: int) -
     params["base"].update(launcher=launcher, tracking_uri="sqlite:///mlflow.db")
     params["freeze"]["output"] = str(prior)
     vla = json.loads(json.dumps(TINY_VLA))
-    vla.update(variant="M3_no_vqa", data=str(data), checkpoints="models/finetune", output="models/planner",
-               devices=devices, strategy="ddp" if devices > 1 else "auto")
+    vla.update(
+        variant="M3_no_vqa",
+        data=str(data),
+        checkpoints="models/finetune",
+        output="models/planner",
+        devices=devices,
+        strategy="ddp" if devices > 1 else "auto",
+    )
     vla["train"].update(steps=STEPS, batch_size=GLOBAL_BATCH // devices, threads=1)
     params["vla"] = vla
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
@@ -49,8 +55,9 @@ def _project(root: Path, data: Path, prior: Path, launcher: str, devices: int) -
 
 
 def _run(root: Path) -> subprocess.CompletedProcess:
-    env = venv_env(OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true", PYTHONWARNINGS="ignore",
-                   MASTER_PORT=str(_free_port()))
+    env = venv_env(
+        OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true", PYTHONWARNINGS="ignore", MASTER_PORT=str(_free_port())
+    )
     for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "RANK", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK", "MASTER_ADDR"):
         env.pop(var, None)
     cmd = [sys.executable, "-m", "lapla.launch", str(REPO / "pipeline" / "finetune.py")]
@@ -83,8 +90,10 @@ def test_two_processes_match_one(runs):
         assert two[k] == pytest.approx(one[k], rel=1e-4, abs=1e-5), (k, one[k], two[k])
     assert one["trainable_parameters"] == two["trainable_parameters"]
     assert one["world_size"] == 1 and two["world_size"] == 2  # the DDP run really ran 2 processes
-    print(f"1 process vs 2 (torchrun, gloo): val L2 1s/2s/3s " + " | ".join(
-        f"{one[k]:.6f} / {two[k]:.6f}" for k in ("val/l2_1s", "val/l2_2s", "val/l2_3s")))
+    print(
+        "1 process vs 2 (torchrun, gloo): val L2 1s/2s/3s "
+        + " | ".join(f"{one[k]:.6f} / {two[k]:.6f}" for k in ("val/l2_1s", "val/l2_2s", "val/l2_3s"))
+    )
 
 
 @pytest.mark.slow
@@ -95,8 +104,9 @@ def test_rank_zero_alone_tracks_and_writes(runs):
         with sqlite3.connect(root / "mlflow.db") as db:
             rows = db.execute("SELECT run_uuid, status FROM runs").fetchall()
             params = dict(db.execute("SELECT key, value FROM params WHERE run_uuid = ?", (record["run_id"],)))
-            metric_keys = {r[0] for r in db.execute("SELECT DISTINCT key FROM metrics WHERE run_uuid = ?",
-                                                     (record["run_id"],))}
+            metric_keys = {
+                r[0] for r in db.execute("SELECT DISTINCT key FROM metrics WHERE run_uuid = ?", (record["run_id"],))
+            }
         assert rows == [(record["run_id"], "FINISHED")], rows  # one run: rank 1 opened none
         assert params["base.launcher"] == ("torchrun" if name == "two" else "local")
         assert {"finetune/val/l2_3s", "val/l2_3s"} <= metric_keys  # the stage's and Lightning's, one run
@@ -111,6 +121,7 @@ def test_rank_zero_alone_tracks_and_writes(runs):
 
 
 def test_launch_rejects_a_missing_script(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "lapla.launch", "nope.py"], cwd=tmp_path, capture_output=True,
-                          text=True, env=venv_env())
+    proc = subprocess.run(
+        [sys.executable, "-m", "lapla.launch", "nope.py"], cwd=tmp_path, capture_output=True, text=True, env=venv_env()
+    )
     assert proc.returncode == 2 and "nope.py: no such script" in proc.stderr

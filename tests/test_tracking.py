@@ -26,6 +26,7 @@ PG = dict(host="127.0.0.1", port=5432, user="postgres")
 
 # ------------------------------------------------------------------ tracking_uri
 
+
 def test_relative_sqlite_anchored_at_dvc_root(tmp_path, monkeypatch):
     root = tmp_path / "project"
     root.mkdir()
@@ -60,6 +61,7 @@ def test_flatten_paths():
 
 
 # ------------------------------------------------------------------ stage_run on a local store
+
 
 @pytest.fixture
 def project(tmp_path, monkeypatch):
@@ -143,8 +145,9 @@ def test_pipeline_outputs_do_not_make_the_tree_dirty(shared):
     root, base, params, store = shared
     (root / "reports" / "eval").mkdir(parents=True, exist_ok=True)
     (root / "reports" / "eval" / "metrics.json").write_text("{}\n")
-    (root / "dvc.lock").write_text("schema: '2.0'\nstages:\n  eval:\n    cmd: x\n    outs:\n"
-                                   "    - path: reports/eval/metrics.json\n      md5: 0\n")
+    (root / "dvc.lock").write_text(
+        "schema: '2.0'\nstages:\n  eval:\n    cmd: x\n    outs:\n    - path: reports/eval/metrics.json\n      md5: 0\n"
+    )
     git_commit_all(root)
     (root / "reports" / "eval" / "metrics.json").write_text('{"x": 1}\n')
     (root / "dvc.lock").write_text((root / "dvc.lock").read_text() + "\n")
@@ -206,6 +209,7 @@ def test_stage_run_logs_more_than_100_params(shared):
 
 # ------------------------------------------------------------------ team mode: PostgreSQL + mlflow server
 
+
 def test_plain_postgresql_uri_has_a_driver():
     import sqlalchemy
 
@@ -250,14 +254,26 @@ class TeamServer:
     def start(self, timeout: float = 120) -> float:
         mlflow_bin = REPO / ".venv" / "bin" / "mlflow"
         cmd = [str(mlflow_bin)] if mlflow_bin.exists() else [sys.executable, "-m", "mlflow"]
-        cmd += ["server", "--backend-store-uri", self.backend, "--artifacts-destination", str(self.artifacts),
-                "--host", "127.0.0.1", "--port", str(self.port), "--workers", "1"]
+        cmd += [
+            "server",
+            "--backend-store-uri",
+            self.backend,
+            "--artifacts-destination",
+            str(self.artifacts),
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(self.port),
+            "--workers",
+            "1",
+        ]
         self.starts += 1
         log = open(self.workdir / f"server-{self.starts}.log", "w")
         env = venv_env(MLFLOW_SERVER_ENABLE_JOB_EXECUTION="false")
         env.pop("MLFLOW_TRACKING_URI", None)
-        self.proc = subprocess.Popen(cmd, cwd=self.workdir, stdout=log, stderr=subprocess.STDOUT,
-                                     start_new_session=True, env=env)
+        self.proc = subprocess.Popen(
+            cmd, cwd=self.workdir, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=env
+        )
         deadline = time.monotonic() + timeout
         while True:
             try:
@@ -311,9 +327,21 @@ def test_team_mode_postgres_server(project, team_server, monkeypatch):
     # a DVC project whose `extract` stage reads data_in/ and writes out/ (run here in process)
     (root / "data_in").mkdir()
     (root / "data_in" / "raw.txt").write_text("raw\n")
-    (root / "dvc.yaml").write_text(yaml.safe_dump({"stages": {"extract": {
-        "cmd": "python stage.py", "deps": ["data_in"], "params": ["base.seed"], "outs": ["out"],
-        "metrics": [{"reports/extract/mlflow_run.json": {"cache": False}}]}}}))
+    (root / "dvc.yaml").write_text(
+        yaml.safe_dump(
+            {
+                "stages": {
+                    "extract": {
+                        "cmd": "python stage.py",
+                        "deps": ["data_in"],
+                        "params": ["base.seed"],
+                        "outs": ["out"],
+                        "metrics": [{"reports/extract/mlflow_run.json": {"cache": False}}],
+                    }
+                }
+            }
+        )
+    )
     (root / "params.yaml").write_text(yaml.safe_dump({"base": base.model_dump()}))
     subprocess.run(["dvc", "init", "--no-scm", "-q"], cwd=root, env=venv_env(), check=True)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", url)
@@ -327,9 +355,11 @@ def test_team_mode_postgres_server(project, team_server, monkeypatch):
     assert record["tracking_uri"] == url and record["run_id"] == run.info.run_id and record["parent_run_id"]
     assert not (root / "mlflow.db").exists() and not (root / "mlartifacts").exists()
     seen = MlflowClient(url).get_run(run.info.run_id).data.tags
-    entry = {"deps": [{"path": "data_in", "md5": seen["dvc.deps.data_in"]}],
-             "outs": [{"path": p, "md5": seen[f"dvc.outs.{p}"]} for p in ("out", "reports/extract/mlflow_run.json")],
-             "params": {"params.yaml": {"base.seed": base.seed}}}
+    entry = {
+        "deps": [{"path": "data_in", "md5": seen["dvc.deps.data_in"]}],
+        "outs": [{"path": p, "md5": seen[f"dvc.outs.{p}"]} for p in ("out", "reports/extract/mlflow_run.json")],
+        "params": {"params.yaml": {"base.seed": base.seed}},
+    }
     (root / "dvc.lock").write_text(yaml.safe_dump({"schema": "2.0", "stages": {"extract": entry}}))  # as DVC would
     monkeypatch.setenv("DVC_STAGE", "freeze")
     prior = write_prior(root / "prior_build")
@@ -340,17 +370,24 @@ def test_team_mode_postgres_server(project, team_server, monkeypatch):
     with stage_run("promote", base, {"promote": {"dry_run": False}}) as promote_run:
         client = MlflowClient()
         client.create_registered_model("lapla-planner")
-        tags = {"lapla.artifact_digest": "d" * 64, "lapla.eval_open": "present", "lapla.eval_closed": "present",
-                "lapla.eval_open.planner_digest": "d" * 64, "lapla.eval_closed.planner_digest": "d" * 64,
-                "open_loop/uniad/l2_3s": "1.2", "closed_loop/success_rate": "70.0",
-                "closed_loop/fault_collision_rate": "3.0"}
+        tags = {
+            "lapla.artifact_digest": "d" * 64,
+            "lapla.eval_open": "present",
+            "lapla.eval_closed": "present",
+            "lapla.eval_open.planner_digest": "d" * 64,
+            "lapla.eval_closed.planner_digest": "d" * 64,
+            "open_loop/uniad/l2_3s": "1.2",
+            "closed_loop/success_rate": "70.0",
+            "closed_loop/fault_collision_rate": "3.0",
+        }
         mlflow.log_text("{}", "planner/config.json")  # stands in for the pyfunc model (tested on SQLite)
         source, run_id = mlflow.get_artifact_uri("planner"), promote_run.info.run_id
         v1 = client.create_model_version("lapla-planner", source, run_id=run_id, tags=tags)
         gates = validate_section("promote", {}).gates
         decision = promote.promote(client, "lapla-planner", gates, version=v1.version)
-        worse = client.create_model_version("lapla-planner", source, run_id=run_id,
-                                            tags={**tags, "closed_loop/success_rate": "40.0"})
+        worse = client.create_model_version(
+            "lapla-planner", source, run_id=run_id, tags={**tags, "closed_loop/success_rate": "40.0"}
+        )
         refused = promote.promote(client, "lapla-planner", gates, version=worse.version)
     assert decision["decision"] == "promoted" and refused["decision"] == "refused"
 
@@ -360,7 +397,9 @@ def test_team_mode_postgres_server(project, team_server, monkeypatch):
     assert got.data.tags["lapla.lineage.dvc_lock"] == "match"  # checked by the next stage, over REST
     assert got.data.tags["lapla.params_sha256"] == lineage.params_sha256(entry["params"])
     assert {(d.dataset.name, d.dataset.digest, d.tags[0].value) for d in got.inputs.dataset_inputs} == {
-        ("data_in", seen["dvc.deps.data_in"], "dvc.dep"), ("out", seen["dvc.outs.out"], "dvc.out")}
+        ("data_in", seen["dvc.deps.data_in"], "dvc.dep"),
+        ("out", seen["dvc.outs.out"], "dvc.out"),
+    }
     assert got.data.params["extract.metadrive.train_maps"] == "1"
     assert got.data.params["extract.cameras.1.name"] == "CAM_FRONT_LEFT"
     assert got.data.tags["lapla.stage"] == "extract"
@@ -417,8 +456,9 @@ def test_training_survives_a_server_outage(tmp_path, team_server, monkeypatch):
     restarter.start()
     with stage_run("finetune", base, {"vla": params.model_dump()}) as run:
         logger = lightning_logger(run)
-        result = fit_vla(params, factory.layout, str(prior), 0, logger=logger, callbacks=[Outage()],
-                         log=lambda *_: None)
+        result = fit_vla(
+            params, factory.layout, str(prior), 0, logger=logger, callbacks=[Outage()], log=lambda *_: None
+        )
         events["trained"] = time.monotonic()
     restarter.join(120)
     assert result["global_step"] == 12
@@ -436,8 +476,10 @@ def test_training_survives_a_server_outage(tmp_path, team_server, monkeypatch):
 
 def test_unreachable_server_fails_fast(project, monkeypatch):
     root, base, params = project
-    for uri, named in ((f"http://127.0.0.1:{free_port()}", None),
-                       ("postgresql://lapla:secret@127.0.0.1:1/mlflow", "postgresql://lapla:***@127.0.0.1:1/mlflow")):
+    for uri, named in (
+        (f"http://127.0.0.1:{free_port()}", None),
+        ("postgresql://lapla:secret@127.0.0.1:1/mlflow", "postgresql://lapla:***@127.0.0.1:1/mlflow"),
+    ):
         monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
         start = time.monotonic()
         with pytest.raises(SystemExit) as info:
@@ -451,6 +493,7 @@ def test_unreachable_server_fails_fast(project, monkeypatch):
 
 
 # ------------------------------------------------------------------ the parent run, in process
+
 
 def test_stage_runs_nest_under_one_parent(shared, monkeypatch):
     root, base, params, store = shared
@@ -510,8 +553,12 @@ def test_buffered_logger_resends_what_the_async_queue_gave_up_on(monkeypatch):
     client = BufferingClient("http://127.0.0.1:1")
     client.log_batch("r1", metrics=[Metric("m", 1.0, 0, 1)], synchronous=False)
     client.log_batch("r1", metrics=[Metric("m", 2.0, 0, 2)], synchronous=False)
-    answers[:] = [ConnectionError("still down"), MlflowException("bad gateway", error_code=TEMPORARILY_UNAVAILABLE),
-                  None, MlflowException("changing param values is not allowed", error_code=INVALID_PARAMETER_VALUE)]
+    answers[:] = [
+        ConnectionError("still down"),
+        MlflowException("bad gateway", error_code=TEMPORARILY_UNAVAILABLE),
+        None,
+        MlflowException("changing param values is not allowed", error_code=INVALID_PARAMETER_VALUE),
+    ]
     assert client.drain(timeout=60) == 2
     assert sent == [("r1", [1])] and answers == []  # step 2 was refused by the server: dropped, not retried
     client.log_batch("r1", metrics=[Metric("m", 3.0, 0, 3)], synchronous=False)
@@ -535,8 +582,13 @@ def test_runs_of_a_killed_process_are_marked_killed_and_linked(shared, monkeypat
     exp = first.info.experiment_id
     host, me = socket.gethostname(), psutil.Process()
     stage = f"finetune-{uuid.uuid4().hex[:6]}"
-    gone = client.create_run(exp, tags={PROCESS_TAG: f"{host}:{me.pid}:{me.create_time() - 100:.2f}",  # pid reused
-                                        "dvc.stage": stage})
+    gone = client.create_run(
+        exp,
+        tags={
+            PROCESS_TAG: f"{host}:{me.pid}:{me.create_time() - 100:.2f}",  # pid reused
+            "dvc.stage": stage,
+        },
+    )
     live = client.create_run(exp, tags={PROCESS_TAG: process_tag(), "dvc.stage": stage})
     elsewhere = client.create_run(exp, tags={PROCESS_TAG: "another-host:1:1.00", "dvc.stage": stage})
     monkeypatch.setenv("DVC_STAGE", stage)

@@ -36,9 +36,13 @@ from lapla.vla.planner import artifact_digest  # noqa: E402
 pytestmark = pytest.mark.slow  # a real MLflow server and browser
 
 CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
-WAIT = 120  # seconds: the machine is slow (under the full suite's two workers it is busy), the UI loads its bundle and then queries the server
-EXPERIMENTS = {"exp-seed1": {"seed": 1, "sr": 60.0, "fault": 5.0, "l2": 1.5},
-               "exp-seed2": {"seed": 2, "sr": 70.0, "fault": 4.0, "l2": 1.4}}
+# seconds: the machine is slow (under the full suite's two workers it is busy), the UI loads its
+# bundle and then queries the server
+WAIT = 120
+EXPERIMENTS = {
+    "exp-seed1": {"seed": 1, "sr": 60.0, "fault": 5.0, "l2": 1.5},
+    "exp-seed2": {"seed": 2, "sr": 70.0, "fault": 4.0, "l2": 1.4},
+}
 
 
 def run_stage(root: Path, stage: str) -> None:
@@ -100,8 +104,12 @@ def server(store):
     import psutil
 
     port = free_port()
-    proc = subprocess.Popen([sys.executable, str(REPO / "scripts" / "ui.py"), "--store", str(store["store"]),
-                             "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(REPO / "scripts" / "ui.py"), "--store", str(store["store"]), "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     lines, printed, url_line = [], {}, threading.Event()
 
     def drain():
@@ -120,8 +128,14 @@ def server(store):
         proc.wait(60)
         pytest.fail(f"scripts/ui.py printed no URL within 120 s (exit code {proc.poll()}):\n" + "".join(lines[-40:]))
     children = psutil.Process(proc.pid).children(recursive=True)
-    yield {"proc": proc, "url": printed["url"], "base": f"http://127.0.0.1:{port}",
-           "children": children, "output": lines, "reader": reader}
+    yield {
+        "proc": proc,
+        "url": printed["url"],
+        "base": f"http://127.0.0.1:{port}",
+        "children": children,
+        "output": lines,
+        "reader": reader,
+    }
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
         proc.wait(60)
@@ -131,9 +145,11 @@ def server(store):
 def browser(tmp_path_factory):
     missing = [str(p) for p in (CHROMIUM, CHROMEDRIVER) if not p.is_file()]
     if missing:
-        pytest.fail(f"{' and '.join(missing)} missing: the browser test needs Debian's chromium and chromium-driver "
-                    "(`make test` installs them: TEST_DEBIAN_PACKAGES in the Makefile; or apt-get install -y chromium "
-                    "chromium-driver)")
+        pytest.fail(
+            f"{' and '.join(missing)} missing: the browser test needs Debian's chromium and chromium-driver "
+            "(`make test` installs them: TEST_DEBIAN_PACKAGES in the Makefile; or apt-get install -y chromium "
+            "chromium-driver)"
+        )
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
@@ -143,8 +159,10 @@ def browser(tmp_path_factory):
         options.add_argument(arg)
     log = tmp_path_factory.mktemp("chromedriver") / "chromedriver.log"
     driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER), log_output=str(log)), options=options)
-    driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride",  # the page itself 1280x800 (the screenshots)
-                           {"width": 1280, "height": 800, "deviceScaleFactor": 1, "mobile": False})
+    driver.execute_cdp_cmd(
+        "Emulation.setDeviceMetricsOverride",  # the page itself 1280x800 (the screenshots)
+        {"width": 1280, "height": 800, "deviceScaleFactor": 1, "mobile": False},
+    )
     driver.set_page_load_timeout(WAIT)
     yield driver
     driver.quit()
@@ -175,7 +193,8 @@ def wait_for(driver, css: str, *texts: str, attribute: str | None = None) -> str
         return False
 
     return WebDriverWait(driver, WAIT, poll_frequency=0.25, ignored_exceptions=(StaleElementReferenceException,)).until(
-        found, f"no {css!r} with {texts} on {driver.current_url} within {WAIT} s")
+        found, f"no {css!r} with {texts} on {driver.current_url} within {WAIT} s"
+    )
 
 
 def click(driver, css: str) -> None:
@@ -184,8 +203,10 @@ def click(driver, css: str) -> None:
     from selenium.webdriver.support import expected_conditions as ec
     from selenium.webdriver.support.ui import WebDriverWait
 
-    WebDriverWait(driver, WAIT).until(ec.element_to_be_clickable((By.CSS_SELECTOR, css)),
-                                      f"no clickable {css!r} on {driver.current_url} within {WAIT} s").click()
+    WebDriverWait(driver, WAIT).until(
+        ec.element_to_be_clickable((By.CSS_SELECTOR, css)),
+        f"no clickable {css!r} on {driver.current_url} within {WAIT} s",
+    ).click()
 
 
 def screenshot(driver, tmp_path: Path, name: str) -> None:
@@ -259,6 +280,7 @@ def wait_for_cells(driver, row_index: str, *texts: str) -> None:
 
 # ------------------------------------------------------------------ the views
 
+
 def test_printed_url_opens_the_runs_table_with_the_headline_columns(ui_page, server, store, tmp_path):
     from selenium.webdriver.common.by import By
 
@@ -273,17 +295,24 @@ def test_printed_url_opens_the_runs_table_with_the_headline_columns(ui_page, ser
             for name in headline:  # the headline columns
                 wait_for_header(ui_page, name)
             break
-        except AssertionError:
+        except AssertionError as missing:
             # Seen in CI and in one of three full-suite runs here, under load: the view's name shows and the runs load,
             # but the "Version" column never does. Keep what the page showed, load it once more,
             # and say so; a second miss fails.
-            shown = [e.get_attribute("data-testid") for e in
-                     ui_page.find_elements(By.CSS_SELECTOR, '[data-testid^="sort-header-"]')]
+            shown = [
+                e.get_attribute("data-testid")
+                for e in ui_page.find_elements(By.CSS_SELECTOR, '[data-testid^="sort-header-"]')
+            ]
             screenshot(ui_page, tmp_path, f"runs_missing_columns_{attempt}")
             if attempt == 2:
-                raise AssertionError(f"the runs table shows {shown}, not all of {headline}, after a reload too")
-            warnings.warn(f"the runs table's first load showed the headers {shown}, not all of {headline}; "
-                          f"a reload showed them (screenshot in {tmp_path})")
+                raise AssertionError(
+                    f"the runs table shows {shown}, not all of {headline}, after a reload too"
+                ) from missing
+            warnings.warn(
+                f"the runs table's first load showed the headers {shown}, not all of {headline}; "
+                f"a reload showed them (screenshot in {tmp_path})",
+                stacklevel=2,
+            )
     for name, exp in EXPERIMENTS.items():  # each pipeline execution is a row: its commit and its numbers
         index = wait_for(ui_page, ".ag-pinned-left-cols-container .ag-row", name, attribute="row-index")
         commit = store["parents"][name]["commit"][:6]
@@ -318,9 +347,13 @@ def test_registry_pages_show_the_champion_and_its_metrics(ui_page, server, tmp_p
     screenshot(ui_page, tmp_path, "version")
     # the version's metrics are its logged model's: the version page links to it ("Source Model")
     click(ui_page, '[data-testid="source-model-link"]')
-    for metric, value in (("closed_loop/success_rate", "70"), ("closed_loop/fault_collision_rate", "4"),
-                          ("closed_loop/offroad_rate", "3.33"), ("closed_loop/route_completion", "81.2"),
-                          ("open_loop/uniad/l2_3s", "1.4")):  # a row of the metrics table each: name, value
+    for metric, value in (
+        ("closed_loop/success_rate", "70"),
+        ("closed_loop/fault_collision_rate", "4"),
+        ("closed_loop/offroad_rate", "3.33"),
+        ("closed_loop/route_completion", "81.2"),
+        ("open_loop/uniad/l2_3s", "1.4"),
+    ):  # a row of the metrics table each: name, value
         wait_for(ui_page, "[role='row']", metric, value)
     first = ui_page.find_element(By.XPATH, "//*[@role='row'][.//*[text()='closed_loop/fault_collision_rate']]")
     ui_page.execute_script("arguments[0].scrollIntoView({block: 'center'})", first)
@@ -328,6 +361,7 @@ def test_registry_pages_show_the_champion_and_its_metrics(ui_page, server, tmp_p
 
 
 # ------------------------------------------------------------------ make ui itself
+
 
 def test_make_ui_refuses_a_store_without_runs(tmp_path, monkeypatch, capsys):
     from mlflow.tracking import MlflowClient

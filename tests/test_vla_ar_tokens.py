@@ -69,8 +69,15 @@ def env(tmp_path_factory):
     from lapla.vla.module import fit_vla
 
     tmp = tmp_path_factory.mktemp("vla_ar")
-    layout = Layout(cameras=("CAM_A", "CAM_B"), history_frames=1, history_steps=4, future_steps=6, dt=0.5,
-                    image_width=16, image_height=16)
+    layout = Layout(
+        cameras=("CAM_A", "CAM_B"),
+        history_frames=1,
+        history_steps=4,
+        future_steps=6,
+        dt=0.5,
+        image_width=16,
+        image_height=16,
+    )
     data = write_dataset(tmp / "data", FrameFactory(layout))
     prior = write_prior(tmp)
     params = vla_params(tmp, data, variant="ar_tokens", kdisk_size=16, train={"steps": 4})
@@ -153,8 +160,11 @@ def test_kv_cached_greedy_equals_uncached(env):
     model.eval()
     lengths = []
     hook = model.text_model.register_forward_pre_hook(
-        lambda m, a, kw: lengths.append((kw.get("inputs_embeds") if kw.get("input_ids") is None
-                                         else kw["input_ids"]).shape[1]), with_kwargs=True)
+        lambda m, a, kw: lengths.append(
+            (kw.get("inputs_embeds") if kw.get("input_ids") is None else kw["input_ids"]).shape[1]
+        ),
+        with_kwargs=True,
+    )
     try:
         cached = model.generate(batch, use_cache=True)
     finally:
@@ -167,13 +177,15 @@ def test_kv_cached_greedy_equals_uncached(env):
     # teacher forcing on the greedy tokens gives the decoding's logits (same positions, same inputs)
     from lapla.vla.ar_tokens import decode_codes
 
-    forced = dict(batch, future=torch.from_numpy(decode_codes(cached["codes"].numpy(),
-                                                              model.codebook.numpy())).float(),
-                  future_valid=torch.ones_like(batch["future_valid"]))
+    forced = dict(
+        batch,
+        future=torch.from_numpy(decode_codes(cached["codes"].numpy(), model.codebook.numpy())).float(),
+        future_valid=torch.ones_like(batch["future_valid"]),
+    )
     with torch.no_grad():
         tf = model.teacher_forced(forced)
     assert torch.equal(tf["action_codes"], cached["codes"])
-    torch.testing.assert_close(tf["action_logits"][..., model.base_vocab:], cached["logits"], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(tf["action_logits"][..., model.base_vocab :], cached["logits"], atol=1e-4, rtol=1e-4)
 
 
 def test_planner_load_and_plan(env):

@@ -11,8 +11,17 @@ TINY_VLA = {  # the paper's training recipe (LoRA, Best-of-N); the defaults' (fu
     "deterministic": False,
     "candidates": 4,
     "vqa_max_tokens": 24,
-    "backbone": {"hidden_size": 32, "intermediate_size": 64, "num_layers": 2, "num_heads": 2, "text_vocab_size": 300,
-                 "image_size": 16, "vq_codebook_size": 32, "vq_levels": 3, "vq_pretrain_steps": 0},
+    "backbone": {
+        "hidden_size": 32,
+        "intermediate_size": 64,
+        "num_layers": 2,
+        "num_heads": 2,
+        "text_vocab_size": 300,
+        "image_size": 16,
+        "vq_codebook_size": 32,
+        "vq_levels": 3,
+        "vq_pretrain_steps": 0,
+    },
     "lora": {"r": 4, "alpha": 8.0},
     "train": {"steps": 4, "batch_size": 4, "warmup_steps": 1, "lr": 0.01, "lora_lr": 0.01},
 }
@@ -43,8 +52,16 @@ def corpus_rows(dt: float, n: int = 6, steps: int = 30) -> list[dict]:
         yaw = np.cumsum(rng.normal(0, 0.05, steps))
         speed = rng.uniform(3, 12)
         xy = np.cumsum(np.c_[np.cos(yaw), np.sin(yaw)] * speed * dt, axis=0)
-        rows.append({"trajectory_id": f"synthetic/{i}", "source": "synthetic", "split": "val" if i == n - 1 else "train",
-                     "kind": "driving", "dt": float(dt), "poses": np.c_[xy, yaw].astype(np.float32).tolist()})
+        rows.append(
+            {
+                "trajectory_id": f"synthetic/{i}",
+                "source": "synthetic",
+                "split": "val" if i == n - 1 else "train",
+                "kind": "driving",
+                "dt": float(dt),
+                "poses": np.c_[xy, yaw].astype(np.float32).tolist(),
+            }
+        )
     return rows
 
 
@@ -84,7 +101,9 @@ def random_batch(layout, n_visual_per_view: int, vocab_ids, b: int = 2, seed: in
         "command": torch.tensor(g.integers(0, 3, b)),
         "future": torch.tensor(g.normal(size=(b, layout.future_steps, 3)), dtype=torch.float32),
         "future_valid": torch.ones(b, layout.future_steps, dtype=torch.bool),
-        "route": torch.tensor(np.c_[5.0 * np.arange(1, 13), g.normal(0, 1, 12)], dtype=torch.float32)[None].repeat(b, 1, 1),
+        "route": torch.tensor(np.c_[5.0 * np.arange(1, 13), g.normal(0, 1, 12)], dtype=torch.float32)[None].repeat(
+            b, 1, 1
+        ),
         "route_valid": torch.ones(b, dtype=torch.bool),
     }
 

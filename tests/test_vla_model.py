@@ -22,8 +22,15 @@ def env(tmp_path_factory):
     from lapla.vla.module import build_module, prepare_backbone
 
     tmp = tmp_path_factory.mktemp("vla_model")
-    layout = Layout(cameras=("CAM_A", "CAM_B"), history_frames=1, history_steps=4, future_steps=6, dt=0.5,
-                    image_width=16, image_height=16)
+    layout = Layout(
+        cameras=("CAM_A", "CAM_B"),
+        history_frames=1,
+        history_steps=4,
+        future_steps=6,
+        dt=0.5,
+        image_width=16,
+        image_height=16,
+    )
     data = write_dataset(tmp / "data", FrameFactory(layout))
     prior_path = write_prior(tmp)
     params = vla_params(tmp, data, backbone={"vq_pretrain_steps": 2, "vq_pretrain_batch": 2})
@@ -34,12 +41,34 @@ def env(tmp_path_factory):
     model, module = build_module(params, layout, backbone, tok, prior, enc.visual_ids.shape[1], 0)
     dm = VLADataModule(enc, enc, tok, params, 0)
     batch = next(iter(dm.train_dataloader()))
-    return dict(tmp=tmp, layout=layout, data=data, prior_path=prior_path, params=params, backbone=backbone, tok=tok,
-                bdir=bdir, prior=prior, model=model, module=module, batch=batch, enc=enc)
+    return dict(
+        tmp=tmp,
+        layout=layout,
+        data=data,
+        prior_path=prior_path,
+        params=params,
+        backbone=backbone,
+        tok=tok,
+        bdir=bdir,
+        prior=prior,
+        model=model,
+        module=module,
+        batch=batch,
+        enc=enc,
+    )
 
 
-EXPECTED_TRAINABLE = ("lora_A", "lora_B", "queries", "phi_hist.", "phi_route.", "phi_fut.", "perturb.bases",
-                      "perturb.scales", "phi_score.")
+EXPECTED_TRAINABLE = (
+    "lora_A",
+    "lora_B",
+    "queries",
+    "phi_hist.",
+    "phi_route.",
+    "phi_fut.",
+    "perturb.bases",
+    "perturb.scales",
+    "phi_score.",
+)
 
 
 def test_exact_trainable_set_gets_gradients(env):
@@ -147,12 +176,20 @@ def test_heading_from_positions_on_an_arc_and_a_stop():
     assert assert_headed_along_travel(with_heading(arc)) == 6
     # a plan that moves, stops (exactly, then by less than 5 cm), and moves again; one that stands
     # from the start keeps the current heading 0; one that reverses points backwards
-    plans = torch.tensor([[[1.0, 0.0], [2.0, 1.0], [2.0, 1.0], [2.0, 1.03], [2.0, 3.0]],
-                          [[0.0, 0.0], [0.01, 0.0], [0.02, 0.01], [0.02, 0.01], [1.0, 1.0]],
-                          [[-1.0, 0.0], [-2.0, 0.0], [-2.0, 0.0], [-2.0, 0.0], [-2.0, 0.0]]])
-    want = torch.tensor([[0.0, math.pi / 4, math.pi / 4, math.pi / 4, math.pi / 2],
-                         [0.0, 0.0, 0.0, 0.0, math.atan2(0.99, 0.98)],
-                         [math.pi, math.pi, math.pi, math.pi, math.pi]])
+    plans = torch.tensor(
+        [
+            [[1.0, 0.0], [2.0, 1.0], [2.0, 1.0], [2.0, 1.03], [2.0, 3.0]],
+            [[0.0, 0.0], [0.01, 0.0], [0.02, 0.01], [0.02, 0.01], [1.0, 1.0]],
+            [[-1.0, 0.0], [-2.0, 0.0], [-2.0, 0.0], [-2.0, 0.0], [-2.0, 0.0]],
+        ]
+    )
+    want = torch.tensor(
+        [
+            [0.0, math.pi / 4, math.pi / 4, math.pi / 4, math.pi / 2],
+            [0.0, 0.0, 0.0, 0.0, math.atan2(0.99, 0.98)],
+            [math.pi, math.pi, math.pi, math.pi, math.pi],
+        ]
+    )
     torch.testing.assert_close(heading_from_positions(plans), want)
     assert assert_headed_along_travel(with_heading(plans)) == 3 + 1 + 2
     assert heading_from_positions(plans.bfloat16()).dtype == torch.bfloat16
@@ -189,8 +226,15 @@ def _variant(env, variant: str):
     if variant == "M3":
         return env["model"]
     backbone, tok = load_backbone(env["bdir"])
-    model, _ = build_module(env["params"].model_copy(update={"variant": variant}), env["layout"], backbone, tok,
-                            env["prior"], env["enc"].visual_ids.shape[1], 0)
+    model, _ = build_module(
+        env["params"].model_copy(update={"variant": variant}),
+        env["layout"],
+        backbone,
+        tok,
+        env["prior"],
+        env["enc"].visual_ids.shape[1],
+        0,
+    )
     return model
 
 
@@ -299,8 +343,7 @@ def env_default(env):
 
     params = env["params"].model_copy(update={"tune": "full", "deterministic": True, "route_tokens": 8})
     backbone, tok = load_backbone(env["bdir"])  # a fresh copy: LoRA injection changes a backbone in place
-    model, module = build_module(params, env["layout"], backbone, tok, env["prior"],
-                                 env["enc"].visual_ids.shape[1], 0)
+    model, module = build_module(params, env["layout"], backbone, tok, env["prior"], env["enc"].visual_ids.shape[1], 0)
     return dict(env, params=params, model=model, module=module)
 
 
@@ -323,7 +366,8 @@ def test_full_tune_trains_the_language_model_not_the_image_tokenizer(env_default
     opt = env_default["module"].configure_optimizers()["optimizer"]
     t = env_default["params"].train
     assert sorted(g["initial_lr"] if "initial_lr" in g else g["lr"] for g in opt.param_groups) == sorted(
-        [t.backbone_lr, t.lr])
+        [t.backbone_lr, t.lr]
+    )
     model.zero_grad(set_to_none=True)
 
 
@@ -340,14 +384,14 @@ def test_plan_follows_the_route_tokens_and_ignores_an_invalid_route(env_default)
     assert a.shape[1] == 1  # deterministic: one candidate
     assert not torch.allclose(a, b)
     torch.testing.assert_close(c, d)  # a masked-out route is not seen
-    assert model.seq.n_route == 8 and model.seq.query_start == (model.seq.n_visual + model.seq.n_history + 8
-                                                                 + model.seq.n_instruction)
+    assert model.seq.n_route == 8 and model.seq.query_start == (
+        model.seq.n_visual + model.seq.n_history + 8 + model.seq.n_instruction
+    )
 
 
 def test_route_tokens_zero_is_the_papers_sequence(env):
-    from lapla.vla.module import build_module
-
     from lapla.vla.backbone import load_backbone
+    from lapla.vla.module import build_module
 
     params = env["params"].model_copy(update={"route_tokens": 0})
     backbone, tok = load_backbone(env["bdir"])

@@ -25,8 +25,15 @@ def setup(tmp_path_factory):
     from lapla.data.schema import Layout
 
     tmp = tmp_path_factory.mktemp("vla_train")
-    layout = Layout(cameras=("CAM_A", "CAM_B"), history_frames=1, history_steps=4, future_steps=6, dt=0.5,
-                    image_width=16, image_height=16)
+    layout = Layout(
+        cameras=("CAM_A", "CAM_B"),
+        history_frames=1,
+        history_steps=4,
+        future_steps=6,
+        dt=0.5,
+        image_width=16,
+        image_height=16,
+    )
     data = write_dataset(tmp / "data", FrameFactory(layout))
     return tmp, layout, data, write_prior(tmp)
 
@@ -168,9 +175,14 @@ def test_two_fits_from_scratch_write_the_same_backbone_and_weights(setup):
         result, params, _ = _fit(setup, name, backbone={"vq_pretrain_steps": 2})
         export_planner(result, params, layout, params.output, {"val/l2_3s": 1.0, "stage_seconds": 1.0 + len(dirs)})
         dirs.append(Path(params.output))
-    files = sorted(p.relative_to(dirs[0]) for p in dirs[0].rglob("*") if p.is_file() and p.name != "config.json"
-                   or p.parent.name == "backbone")
-    assert "backbone/lapla_backbone.json" in {str(f) for f in files} and "trained.safetensors" in {str(f) for f in files}
+    files = sorted(
+        p.relative_to(dirs[0])
+        for p in dirs[0].rglob("*")
+        if p.is_file() and p.name != "config.json" or p.parent.name == "backbone"
+    )
+    assert "backbone/lapla_backbone.json" in {str(f) for f in files} and "trained.safetensors" in {
+        str(f) for f in files
+    }
     for f in files:
         assert (dirs[0] / f).read_bytes() == (dirs[1] / f).read_bytes(), f
     assert "seconds" not in json.loads((dirs[0] / "backbone" / "lapla_backbone.json").read_text())["vq_pretrain"]
@@ -181,8 +193,7 @@ def test_planner_tokenises_each_view_once(setup, trained):
     input check) are not tokenised again, and the ids (so the plans) equal uncached tokenising."""
     from lapla.data.images import decode_image
     from lapla.data.shards import iter_frames
-    from lapla.vla.backbone import visual_token_ids
-    from lapla.vla.backbone import frame_images
+    from lapla.vla.backbone import frame_images, visual_token_ids
     from lapla.vla.planner import Planner, export_planner
 
     tmp, layout, data, _ = setup
@@ -237,15 +248,21 @@ def test_finetune_variant_stage_writes_beside_the_default():
 
     from lapla.config import ParamsError, validate_section
 
-    spec = importlib.util.spec_from_file_location("finetune_stage", Path(__file__).parents[1] / "pipeline" / "finetune.py")
+    spec = importlib.util.spec_from_file_location(
+        "finetune_stage", Path(__file__).parents[1] / "pipeline" / "finetune.py"
+    )
     stage = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(stage)
     params = validate_section("vla", {"checkpoints": "models/finetune", "output": "models/planner"})
     same, name = stage.variant_params(params, None)
     assert same is params and name == "finetune"
     ar, name = stage.variant_params(params, "ar_tokens")
-    assert (ar.variant, ar.checkpoints, ar.output, name) == ("ar_tokens", "models/finetune_ar_tokens",
-                                                             "models/planner_ar_tokens", "finetune_ar_tokens")
+    assert (ar.variant, ar.checkpoints, ar.output, name) == (
+        "ar_tokens",
+        "models/finetune_ar_tokens",
+        "models/planner_ar_tokens",
+        "finetune_ar_tokens",
+    )
     assert ar.lora == params.lora and ar.train == params.train
     with pytest.raises(ParamsError, match="vla.variant"):
         stage.variant_params(params, "M9")
@@ -260,8 +277,9 @@ def test_run_history_stays_out_of_the_planner_artifact(setup, trained, tmp_path)
     result, params, _ = trained
     a, b = tmp_path / "a", tmp_path / "b"
     export_planner(result, params, layout, a, {"val/l2_3s": 1.5, "train_seconds": 12.0, "resumed": False})
-    export_planner(result, params, layout, b, {"val/l2_3s": 1.5, "train_seconds": 99.0, "backbone_seconds": 3.0,
-                                               "resumed": True})
+    export_planner(
+        result, params, layout, b, {"val/l2_3s": 1.5, "train_seconds": 99.0, "backbone_seconds": 3.0, "resumed": True}
+    )
     assert artifact_digest(a) == artifact_digest(b)
     import json
 

@@ -44,7 +44,9 @@ def profile_overrides(profile: dict, prefix: str = "") -> list[str]:
         if isinstance(value, dict):
             out.extend(profile_overrides(value, f"{prefix}{key}."))
         else:
-            out.append(f"{prefix}{key}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix(chr(10) + '...')}")
+            out.append(
+                f"{prefix}{key}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix(chr(10) + '...')}"
+            )
     return out
 
 
@@ -123,8 +125,10 @@ def _prior_reconstruct(args) -> int:
     with atomic_file(args.output, "wb") as f:
         np.save(f, recon)
     error = np.linalg.norm(recon[..., :2] - poses[..., :2], axis=-1)
-    print(f"reconstructed {poses.shape[0]} x {poses.shape[1]} poses (prior dt {model.config.dt} s): "
-          f"mean position error {error.mean():.4f} m, final {error[:, -1].mean():.4f} m -> {args.output}")
+    print(
+        f"reconstructed {poses.shape[0]} x {poses.shape[1]} poses (prior dt {model.config.dt} s): "
+        f"mean position error {error.mean():.4f} m, final {error[:, -1].mean():.4f} m -> {args.output}"
+    )
     return 0
 
 
@@ -165,8 +169,10 @@ def _eval_closed(args) -> int:
     params = load_section("eval_closed", args.params)
     summary = score(params, planners, args.scenarios, args.output, args.workers)
     for row, agg in summary["rows"].items():
-        print(f"{row}: SR {agg['success_rate']:.1f} FC {agg['fault_collision_rate']:.1f} OR {agg['offroad_rate']:.1f} "
-              f"RC {agg['route_completion']:.1f} ({agg['scenarios']} scenarios; failed {agg['failed']})")
+        print(
+            f"{row}: SR {agg['success_rate']:.1f} FC {agg['fault_collision_rate']:.1f} OR {agg['offroad_rate']:.1f} "
+            f"RC {agg['route_completion']:.1f} ({agg['scenarios']} scenarios; failed {agg['failed']})"
+        )
     return 0
 
 
@@ -214,8 +220,13 @@ def main(argv: list[str] | None = None) -> int:
     metrics.set_defaults(func=_eval_metrics)
 
     closed = ev.add_parser("closed", help="score planners closed-loop on a scenario file (tuning: not closed_loop_v1)")
-    closed.add_argument("--planner", action="append", required=True, metavar="ROW=PATH",
-                        help="a row name and its planner (directory or baseline artifact); 'expert' for the IDM expert")
+    closed.add_argument(
+        "--planner",
+        action="append",
+        required=True,
+        metavar="ROW=PATH",
+        help="a row name and its planner (directory or baseline artifact); 'expert' for the IDM expert",
+    )
     closed.add_argument("--scenarios", required=True, help="a scenario file (python -m lapla.closed_loop.scenarios)")
     closed.add_argument("--output", required=True, help="folder for the rows' scenarios.csv and summary.json")
     closed.add_argument("--workers", type=int, default=2, help="shards driven at once (one process each)")
@@ -234,10 +245,17 @@ def main(argv: list[str] | None = None) -> int:
     srv.add_argument("--output-rate-hz", type=float, default=None, help="rate of returned poses (default 1/dt)")
     srv.add_argument("--grace-s", type=float, default=10.0, help="on SIGTERM/SIGINT, time for in-flight calls")
     srv.add_argument("--allow-shutdown", action="store_true", help="honour the shut_down RPC")
-    srv.add_argument("--camera-map", default="", metavar="ROLE=ID,...",
-                     help="the session camera feeding each planner view (default: same name, else AlpaSim's rig)")
-    srv.add_argument("--allow-missing-cameras", action="store_true",
-                     help="a planner view without a session camera is black (flagged in the debug info), not refused")
+    srv.add_argument(
+        "--camera-map",
+        default="",
+        metavar="ROLE=ID,...",
+        help="the session camera feeding each planner view (default: same name, else AlpaSim's rig)",
+    )
+    srv.add_argument(
+        "--allow-missing-cameras",
+        action="store_true",
+        help="a planner view without a session camera is black (flagged in the debug info), not refused",
+    )
     srv.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     srv.add_argument("--params", default="params.yaml", help="for base.tracking_uri when resolving models:/ URIs")
     srv.set_defaults(func=_serve)

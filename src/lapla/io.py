@@ -60,5 +60,7 @@ def load_safetensors(path: str | Path) -> dict:
     except FileNotFoundError:
         raise
     except Exception as e:  # noqa: BLE001 - SafetensorError, OSError: all mean the same here
-        raise DamagedFile(f"{path}: not a readable safetensors file ({type(e).__name__}: {e}); restore it "
-                          "(`dvc checkout`, or re-run the stage that wrote it)") from None
+        raise DamagedFile(
+            f"{path}: not a readable safetensors file ({type(e).__name__}: {e}); restore it "
+            "(`dvc checkout`, or re-run the stage that wrote it)"
+        ) from None

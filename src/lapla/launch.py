@@ -37,8 +37,11 @@ import sys
 from pathlib import Path
 
 VISIBLE = {"cuda": "CUDA_VISIBLE_DEVICES", "npu": "ASCEND_RT_VISIBLE_DEVICES"}
-IFNAME = {"cpu": ("GLOO_SOCKET_IFNAME",), "cuda": ("NCCL_SOCKET_IFNAME", "GLOO_SOCKET_IFNAME"),
-          "npu": ("HCCL_SOCKET_IFNAME", "GLOO_SOCKET_IFNAME")}
+IFNAME = {
+    "cpu": ("GLOO_SOCKET_IFNAME",),
+    "cuda": ("NCCL_SOCKET_IFNAME", "GLOO_SOCKET_IFNAME"),
+    "npu": ("HCCL_SOCKET_IFNAME", "GLOO_SOCKET_IFNAME"),
+}
 
 
 def resolve_device(device: str) -> str:
@@ -72,17 +75,22 @@ def rendezvous(base, environ) -> tuple[str, int, int]:
     port = int(environ.get("MASTER_PORT") or la.master_port)
     node_rank = int(environ.get("NODE_RANK") or la.node_rank)
     if node_rank >= la.nnodes:
-        raise ValueError(f"NODE_RANK / base.launch.node_rank = {node_rank}: must be below base.launch.nnodes "
-                         f"= {la.nnodes}")
+        raise ValueError(
+            f"NODE_RANK / base.launch.node_rank = {node_rank}: must be below base.launch.nnodes = {la.nnodes}"
+        )
     return addr, port, node_rank
 
 
 def launch_env(base, device: str, environ=None) -> dict[str, str]:
     """The variables every process of the run gets (added to ``environ``)."""
     environ = os.environ if environ is None else environ
-    env = {"DS_ACCELERATOR": device, "LAPLA_DEVICE": device, "LAPLA_LAUNCHER": base.launcher,
-           "LAPLA_DIST_BACKEND": environ.get("LAPLA_DIST_BACKEND") or {"cpu": "gloo", "cuda": "nccl",
-                                                                        "npu": "hccl"}[device]}
+    env = {
+        "DS_ACCELERATOR": device,
+        "LAPLA_DEVICE": device,
+        "LAPLA_LAUNCHER": base.launcher,
+        "LAPLA_DIST_BACKEND": environ.get("LAPLA_DIST_BACKEND")
+        or {"cpu": "gloo", "cuda": "nccl", "npu": "hccl"}[device],
+    }
     la = base.launch
     if la.visible_devices is not None and device in VISIBLE:
         env[VISIBLE[device]] = la.visible_devices
@@ -98,8 +106,9 @@ def worker_command(script: str, args: list[str]) -> list[str]:
     return ["-m", "lapla.launch", "--worker", script, *args]
 
 
-def launch_command(base, devices: int, script: str, args: list[str], python: str = sys.executable,
-                   environ=None) -> list[str]:
+def launch_command(
+    base, devices: int, script: str, args: list[str], python: str = sys.executable, environ=None
+) -> list[str]:
     """The command that starts the run (for ``slurm``: the one run inside the batch job, per node)."""
     environ = os.environ if environ is None else environ
     la = base.launch
@@ -107,31 +116,61 @@ def launch_command(base, devices: int, script: str, args: list[str], python: str
         return [python, script, *args]
     addr, port, node_rank = rendezvous(base, environ)
     if base.launcher == "torchrun":
-        return [python, "-m", "torch.distributed.run", f"--nnodes={la.nnodes}", f"--nproc_per_node={devices}",
-                f"--node_rank={node_rank}", f"--master_addr={addr}", f"--master_port={port}",
-                *worker_command(script, args)]
+        return [
+            python,
+            "-m",
+            "torch.distributed.run",
+            f"--nnodes={la.nnodes}",
+            f"--nproc_per_node={devices}",
+            f"--node_rank={node_rank}",
+            f"--master_addr={addr}",
+            f"--master_port={port}",
+            *worker_command(script, args),
+        ]
     if base.launcher == "deepspeed":
-        cmd = [python, "-m", "deepspeed.launcher.runner", f"--num_nodes={la.nnodes}", f"--num_gpus={devices}",
-               f"--master_addr={addr}", f"--master_port={port}"]
+        cmd = [
+            python,
+            "-m",
+            "deepspeed.launcher.runner",
+            f"--num_nodes={la.nnodes}",
+            f"--num_gpus={devices}",
+            f"--master_addr={addr}",
+            f"--master_port={port}",
+        ]
         if la.hostfile:
             cmd.append(f"--hostfile={la.hostfile}")
         elif la.nnodes > 1:
             raise ValueError("base.launcher = 'deepspeed' with base.launch.nnodes > 1 needs base.launch.hostfile")
         return [*cmd, "--module", *worker_command(script, args)[1:]]
     if base.launcher == "slurm":  # inside the job, one task per node: node rank and head node from SLURM
-        return [python, "-m", "torch.distributed.run", f"--nnodes={la.nnodes}", f"--nproc_per_node={devices}",
-                "--node_rank=$SLURM_NODEID", "--master_addr=$LAPLA_HEAD_NODE", f"--master_port={port}",
-                *worker_command(script, args)]
+        return [
+            python,
+            "-m",
+            "torch.distributed.run",
+            f"--nnodes={la.nnodes}",
+            f"--nproc_per_node={devices}",
+            "--node_rank=$SLURM_NODEID",
+            "--master_addr=$LAPLA_HEAD_NODE",
+            f"--master_port={port}",
+            *worker_command(script, args),
+        ]
     raise ValueError(f"base.launcher = {base.launcher!r}: unknown")
 
 
-def sbatch_script(base, device: str, devices: int, script: str, args: list[str], python: str = sys.executable,
-                  stage: str = "train") -> str:
+def sbatch_script(
+    base, device: str, devices: int, script: str, args: list[str], python: str = sys.executable, stage: str = "train"
+) -> str:
     """The batch job of ``base.launcher: slurm``: one srun task per node, each starting torchrun."""
     la, sl = base.launch, base.launch.slurm
-    lines = ["#!/bin/bash", f"#SBATCH --job-name=lapla-{stage}", f"#SBATCH --nodes={la.nnodes}",
-             "#SBATCH --ntasks-per-node=1", f"#SBATCH --cpus-per-task={sl.cpus_per_task}",
-             f"#SBATCH --time={sl.time}", f"#SBATCH --output={base.reports_dir}/{stage}/slurm-%j.out"]
+    lines = [
+        "#!/bin/bash",
+        f"#SBATCH --job-name=lapla-{stage}",
+        f"#SBATCH --nodes={la.nnodes}",
+        "#SBATCH --ntasks-per-node=1",
+        f"#SBATCH --cpus-per-task={sl.cpus_per_task}",
+        f"#SBATCH --time={sl.time}",
+        f"#SBATCH --output={base.reports_dir}/{stage}/slurm-%j.out",
+    ]
     if device in VISIBLE:
         lines.append(f"#SBATCH --gres={'gpu' if device == 'cuda' else 'npu'}:{devices}")
     if sl.partition:
@@ -143,12 +182,16 @@ def sbatch_script(base, device: str, devices: int, script: str, args: list[str],
     env.pop("MASTER_ADDR")
     cmd = launch_command(base, devices, script, args, python, {"MASTER_PORT": str(la.master_port), "NODE_RANK": "0"})
     quoted = " ".join(a if a.startswith(("--node_rank=$", "--master_addr=$")) else shlex.quote(a) for a in cmd)
-    lines += ["set -euo pipefail", f"cd {shlex.quote(str(Path.cwd()))}",
-              'LAPLA_HEAD_NODE=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)',
-              "export LAPLA_HEAD_NODE", *(f"export {k}={shlex.quote(v)}" for k, v in sorted(env.items())),
-              "export MASTER_ADDR=$LAPLA_HEAD_NODE",
-              # the single quotes keep $SLURM_NODEID for the task's own shell (one value per node)
-              f"srun --kill-on-bad-exit=1 bash -c {shlex.quote(quoted)}"]
+    lines += [
+        "set -euo pipefail",
+        f"cd {shlex.quote(str(Path.cwd()))}",
+        'LAPLA_HEAD_NODE=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)',
+        "export LAPLA_HEAD_NODE",
+        *(f"export {k}={shlex.quote(v)}" for k, v in sorted(env.items())),
+        "export MASTER_ADDR=$LAPLA_HEAD_NODE",
+        # the single quotes keep $SLURM_NODEID for the task's own shell (one value per node)
+        f"srun --kill-on-bad-exit=1 bash -c {shlex.quote(quoted)}",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -183,8 +226,11 @@ def launch(script: str, args: list[str], params_path: str = "params.yaml", dry_r
         path.write_text(text)
         proc = subprocess.run(cmd)
         if proc.returncode:
-            print(f"launch: the SLURM job of {script} failed (sbatch --wait exit code {proc.returncode}); "
-                  f"its log: {base.reports_dir}/{stage}/slurm-<job id>.out", file=sys.stderr)
+            print(
+                f"launch: the SLURM job of {script} failed (sbatch --wait exit code {proc.returncode}); "
+                f"its log: {base.reports_dir}/{stage}/slurm-<job id>.out",
+                file=sys.stderr,
+            )
         return proc.returncode
     cmd = launch_command(base, vla.devices, script, args)
     if dry_run:

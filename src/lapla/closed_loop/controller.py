@@ -40,8 +40,8 @@ Gains = ControllerParams
 
 
 class Controller:
-    def __init__(self, gains: Gains = Gains(), dt: float = 0.1):
-        self.g, self.dt = gains, dt
+    def __init__(self, gains: Gains | None = None, dt: float = 0.1):
+        self.g, self.dt = gains if gains is not None else Gains(), dt
         self.plan = None  # (K, 4) t_us, x, y, yaw in the world frame
         self._integral, self._last_error = 0.0, None
 

@@ -39,8 +39,18 @@ class TopDown:
         row = self._origin_row - fwd / self.res
         return np.stack([col, row], axis=-1)
 
-    def draw(self, ground, ego: tuple, traffic: np.ndarray, route: np.ndarray, plan, candidates, text: str = "",
-             contact: str | None = None, offroad: bool = False) -> np.ndarray:
+    def draw(
+        self,
+        ground,
+        ego: tuple,
+        traffic: np.ndarray,
+        route: np.ndarray,
+        plan,
+        candidates,
+        text: str = "",
+        contact: str | None = None,
+        offroad: bool = False,
+    ) -> np.ndarray:
         """One (size, size, 3) uint8 RGB frame; ``ego`` = (x, y, yaw, length, width)."""
         from lapla.closed_loop.metrics import box_corners
 
@@ -82,6 +92,7 @@ def write_gif(frames: list[np.ndarray], path: str | Path, frame_s: float) -> Pat
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     images = [Image.fromarray(f) for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=round(frame_s * 1000), loop=0,
-                   optimize=False)
+    images[0].save(
+        path, save_all=True, append_images=images[1:], duration=round(frame_s * 1000), loop=0, optimize=False
+    )
     return path

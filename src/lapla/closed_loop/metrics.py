@@ -154,8 +154,15 @@ def summarize(steps: dict, route_m: float, warmup_steps: int, dt: float) -> dict
     }
 
 
-AGGREGATE_KEYS = ("success_rate", "fault_collision_rate", "offroad_rate", "route_completion", "planner_fps", "jerk",
-                  "lateral_acceleration")
+AGGREGATE_KEYS = (
+    "success_rate",
+    "fault_collision_rate",
+    "offroad_rate",
+    "route_completion",
+    "planner_fps",
+    "jerk",
+    "lateral_acceleration",
+)
 
 
 def aggregate(rows: list[dict], planner_fps: float | None) -> dict:

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lapla.closed_loop import metrics, scenarios as scenario_file
+from lapla.closed_loop import metrics
+from lapla.closed_loop import scenarios as scenario_file
 from lapla.closed_loop.shard import read_rows
 from lapla.config.eval_closed import EXPERT
 
@@ -62,13 +63,17 @@ def collect(params, root: str | Path) -> dict:
             d = shard_dir(root, row, shard)
             if not (d / "scenarios.csv").is_file() or not (d / "timing.json").is_file():
                 ids = [sc.id for sc in sset.shard(shard, params.shards)]
-                problems.append(f"{row}: shard {shard} is missing ({d} has no scenarios.csv / timing.json; "
-                                f"its scenarios: {', '.join(ids)})")
+                problems.append(
+                    f"{row}: shard {shard} is missing ({d} has no scenarios.csv / timing.json; "
+                    f"its scenarios: {', '.join(ids)})"
+                )
                 continue
             timing = json.loads((d / "timing.json").read_text())
             if timing.get("scenario_file_version") != sset.version:
-                problems.append(f"{row}: shard {shard} ran scenario file version {timing.get('scenario_file_version')}, "
-                                f"not {sset.version}")
+                problems.append(
+                    f"{row}: shard {shard} ran scenario file version {timing.get('scenario_file_version')}, "
+                    f"not {sset.version}"
+                )
             rows.extend(read_rows(d / "scenarios.csv"))
             timings.append(timing)
         got = [r["scenario"] for r in rows]
@@ -85,15 +90,23 @@ def collect(params, root: str | Path) -> dict:
         if len(digests) > 1:
             problems.append(f"{row}: its shards scored different planner artifacts {sorted(map(str, digests))}")
         order = {i: n for n, i in enumerate(expected)}
-        out[row] = {"rows": sorted(rows, key=lambda r: order.get(r["scenario"], 1e9)), "timings": timings,
-                    "digest": next(iter(digests)) if len(digests) == 1 else None}
+        out[row] = {
+            "rows": sorted(rows, key=lambda r: order.get(r["scenario"], 1e9)),
+            "timings": timings,
+            "digest": next(iter(digests)) if len(digests) == 1 else None,
+        }
     shards_root = Path(root) / "shards"
     known = {shard_dir(root, row, shard).name for row in params.rows() for shard in range(params.shards)}
-    stale = sorted(d.name for d in shards_root.iterdir() if d.is_dir() and d.name not in known) \
-        if shards_root.is_dir() else []
+    stale = (
+        sorted(d.name for d in shards_root.iterdir() if d.is_dir() and d.name not in known)
+        if shards_root.is_dir()
+        else []
+    )
     if stale:  # e.g. eval_closed.shards lowered: those folders are no stage's output any more
-        problems.append(f"{shards_root} holds shard folders of no current row or shard (eval_closed.shards = "
-                        f"{params.shards}, rows {params.rows()}): {', '.join(stale)}; remove them")
+        problems.append(
+            f"{shards_root} holds shard folders of no current row or shard (eval_closed.shards = "
+            f"{params.shards}, rows {params.rows()}): {', '.join(stale)}; remove them"
+        )
     if problems:
         raise MergeError("the closed-loop shards are incomplete:\n  " + "\n  ".join(problems))
     return {"scenario_set": sset, "rows": out}
@@ -103,23 +116,28 @@ def timing_summary(timings: list[dict]) -> dict:
     drive = np.concatenate([np.asarray(t["drive_s"], np.float64) for t in timings]) if timings else np.zeros(0)
     plan = np.concatenate([np.asarray(t["plan_s"], np.float64) for t in timings]) if timings else np.zeros(0)
     replan = np.concatenate([np.asarray(t["replan_s"], np.float64) for t in timings]) if timings else np.zeros(0)
-    out = {key: float(sum(t.get(key, 0.0) for t in timings))
-           for key in ("wall_s", "sim_s", "reset_s", "env_s", "render_s", "score_s")}
+    out = {
+        key: float(sum(t.get(key, 0.0) for t in timings))
+        for key in ("wall_s", "sim_s", "reset_s", "env_s", "render_s", "score_s")
+    }
     out["drives"] = int(drive.size)
     if drive.size:
-        out.update({
-            "planner_fps": float(replan.size / replan.sum()),
-            "drive_p50_ms": float(np.percentile(drive, 50) * 1e3), "drive_p99_ms": float(np.percentile(drive, 99) * 1e3),
-            "plan_p50_ms": float(np.percentile(plan, 50) * 1e3),
-            "replan_p50_ms": float(np.percentile(replan, 50) * 1e3),
-            "replan_p99_ms": float(np.percentile(replan, 99) * 1e3),
-            # everything in the drive RPC that is not the planner call: gRPC, (de)serialisation,
-            # assembling the observation (decoding the PNG frames) in the server
-            "drive_overhead_share": float(1.0 - plan.sum() / drive.sum()),
-            # the same over a whole replan (frames, egomotion and route submissions + drive)
-            "replan_overhead_share": float(1.0 - plan.sum() / replan.sum()),
-            "server_start_s": float(sum(t.get("server_start_s", 0.0) for t in timings)),
-        })
+        out.update(
+            {
+                "planner_fps": float(replan.size / replan.sum()),
+                "drive_p50_ms": float(np.percentile(drive, 50) * 1e3),
+                "drive_p99_ms": float(np.percentile(drive, 99) * 1e3),
+                "plan_p50_ms": float(np.percentile(plan, 50) * 1e3),
+                "replan_p50_ms": float(np.percentile(replan, 50) * 1e3),
+                "replan_p99_ms": float(np.percentile(replan, 99) * 1e3),
+                # everything in the drive RPC that is not the planner call: gRPC, (de)serialisation,
+                # assembling the observation (decoding the PNG frames) in the server
+                "drive_overhead_share": float(1.0 - plan.sum() / drive.sum()),
+                # the same over a whole replan (frames, egomotion and route submissions + drive)
+                "replan_overhead_share": float(1.0 - plan.sum() / replan.sum()),
+                "server_start_s": float(sum(t.get("server_start_s", 0.0) for t in timings)),
+            }
+        )
     return out
 
 
@@ -134,8 +152,10 @@ def build(params, root: str | Path) -> dict:
     default_digest = artifact_digest(resolve(params.planners[params.default]))
     shard_digest = merged["rows"][params.default]["digest"]
     if shard_digest != default_digest:
-        raise MergeError(f"the {params.default} shards scored planner {shard_digest}, but "
-                         f"{params.planners[params.default]} is now {default_digest}: rerun its shards")
+        raise MergeError(
+            f"the {params.default} shards scored planner {shard_digest}, but "
+            f"{params.planners[params.default]} is now {default_digest}: rerun its shards"
+        )
     aggregates, timing, labels, all_rows = {}, {}, {}, []
     for row, data in merged["rows"].items():
         timing[row] = timing_summary(data["timings"])
@@ -171,9 +191,11 @@ def table(result: dict, sset) -> str:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for label, r in result["rows"].items():
-        lines.append(f"| {label} | ours, embedded MetaDrive | {_f(r['fault_collision_rate'])} | {_f(r['offroad_rate'])} | "
-                     f"{_f(r['route_completion'])} | {_f(r['success_rate'])} | {_f(r['planner_fps'], 3)} | "
-                     f"{_f(r['jerk'])} | {_f(r['lateral_acceleration'])} |")
+        lines.append(
+            f"| {label} | ours, embedded MetaDrive | {_f(r['fault_collision_rate'])} | {_f(r['offroad_rate'])} | "
+            f"{_f(r['route_completion'])} | {_f(r['success_rate'])} | {_f(r['planner_fps'], 3)} | "
+            f"{_f(r['jerk'])} | {_f(r['lateral_acceleration'])} |"
+        )
     for name, fc, orr, rc, sr, fps in PAPER_ALPASIM:
         lines.append(f"| {name} | paper, AlpaSim | {fc:.2f} | {orr:.2f} | {rc:.2f} | {sr:.2f} | {fps:.3f} | – | – |")
     lines += [
@@ -186,14 +208,17 @@ def table(result: dict, sset) -> str:
         "rows are its published AlpaSim numbers (a different simulator, scenes and planner scale): not comparable",
         "one to one.",
         "",
-        "| Model | wall (s) | drives | drive p50 / p99 (ms) | planner p50 (ms) | replan p50 / p99 (ms) | gRPC + serving share of drive / replan |",
+        "| Model | wall (s) | drives | drive p50 / p99 (ms) | planner p50 (ms) | replan p50 / p99 (ms) "
+        "| gRPC + serving share of drive / replan |",
         "|---|---|---|---|---|---|---|",
     ]
     for label, t in result["timing"].items():
         if t.get("drives"):
-            lines.append(f"| {label} | {t['wall_s']:.0f} | {t['drives']} | {t['drive_p50_ms']:.1f} / {t['drive_p99_ms']:.1f} | "
-                         f"{t['plan_p50_ms']:.1f} | {t['replan_p50_ms']:.1f} / {t['replan_p99_ms']:.1f} | "
-                         f"{100 * t['drive_overhead_share']:.0f} % / {100 * t['replan_overhead_share']:.0f} % |")
+            lines.append(
+                f"| {label} | {t['wall_s']:.0f} | {t['drives']} | {t['drive_p50_ms']:.1f} / {t['drive_p99_ms']:.1f} | "
+                f"{t['plan_p50_ms']:.1f} | {t['replan_p50_ms']:.1f} / {t['replan_p99_ms']:.1f} | "
+                f"{100 * t['drive_overhead_share']:.0f} % / {100 * t['replan_overhead_share']:.0f} % |"
+            )
         else:
             lines.append(f"| {label} | {t['wall_s']:.0f} | 0 | – | – | – | – |")
     return "\n".join(lines) + "\n"

@@ -44,6 +44,7 @@ SIM_HZ = 10
 SIM_DT = 1.0 / SIM_HZ
 AGENT_RANGE_M = 75.0  # traffic further away is neither drawn nor scored
 
+
 @dataclass(frozen=True)
 class RuntimeSettings:
     warmup_s: float = 2.0
@@ -99,10 +100,22 @@ def make_env(scenario, steps: int):
     from metadrive.envs import MetaDriveEnv
 
     BaseEngine.try_pull_asset = lambda self: None  # the no-render path needs no assets
-    return MetaDriveEnv(dict(
-        use_render=False, agent_policy=_handover_policy(), start_seed=scenario.map_seed, num_scenarios=1,
-        traffic_density=scenario.traffic_density, map=scenario.map, horizon=steps + 10, out_of_road_done=False,
-        crash_vehicle_done=False, crash_object_done=False, crash_human_done=False, log_level=50))
+    return MetaDriveEnv(
+        dict(
+            use_render=False,
+            agent_policy=_handover_policy(),
+            start_seed=scenario.map_seed,
+            num_scenarios=1,
+            traffic_density=scenario.traffic_density,
+            map=scenario.map,
+            horizon=steps + 10,
+            out_of_road_done=False,
+            crash_vehicle_done=False,
+            crash_object_done=False,
+            crash_human_done=False,
+            log_level=50,
+        )
+    )
 
 
 def traffic_boxes(env) -> np.ndarray:
@@ -146,12 +159,24 @@ class PlannerLink:
         rig = self.layout.rig if isinstance(self.layout.rig, dict) else {}
         missing = [c for c in self.layout.cameras if not isinstance(rig.get(c), dict) or "fov_deg" not in rig[c]]
         if missing:
-            raise ValueError(f"{planner_dir}: the planner's layout does not describe cameras {missing}, so the "
-                             "closed loop cannot render them (a planner trained on the embedded simulator's rig has them)")
-        specs = [CameraSpec(name=c, width=int(rig[c]["width"]), height=int(rig[c]["height"]),
-                            fov_deg=float(rig[c]["fov_deg"]), x=float(rig[c]["x"]), y=float(rig[c]["y"]),
-                            z=float(rig[c]["z"]), yaw_deg=float(rig[c]["yaw_deg"]),
-                            pitch_deg=float(rig[c]["pitch_deg"])) for c in self.layout.cameras]
+            raise ValueError(
+                f"{planner_dir}: the planner's layout does not describe cameras {missing}, so the "
+                "closed loop cannot render them (a planner trained on the embedded simulator's rig has them)"
+            )
+        specs = [
+            CameraSpec(
+                name=c,
+                width=int(rig[c]["width"]),
+                height=int(rig[c]["height"]),
+                fov_deg=float(rig[c]["fov_deg"]),
+                x=float(rig[c]["x"]),
+                y=float(rig[c]["y"]),
+                z=float(rig[c]["z"]),
+                yaw_deg=float(rig[c]["yaw_deg"]),
+                pitch_deg=float(rig[c]["pitch_deg"]),
+            )
+            for c in self.layout.cameras
+        ]
         ids = harness_camera_ids(self.layout)
         self.client, self.rig = client, CameraRig(specs)
         self.names = [ids[c] for c in self.layout.cameras]
@@ -166,8 +191,13 @@ def _rig_frame(vec_world, yaw):
     return c * vec_world[0] + s * vec_world[1], -s * vec_world[0] + c * vec_world[1]
 
 
-def run_scenario(scenario, settings: RuntimeSettings, link: PlannerLink | None = None, session_id: str | None = None,
-                 warmup_s: float | None = None) -> Rollout:
+def run_scenario(
+    scenario,
+    settings: RuntimeSettings,
+    link: PlannerLink | None = None,
+    session_id: str | None = None,
+    warmup_s: float | None = None,
+) -> Rollout:
     """Drive one scenario (the IDM expert when ``link`` is None) and score it."""
     from lapla.data.images import encode_png
     from lapla.data.sources.metadrive import ground_map
@@ -178,8 +208,15 @@ def run_scenario(scenario, settings: RuntimeSettings, link: PlannerLink | None =
     every = settings.replan_every
     t0 = time.perf_counter()
     env = make_env(scenario, n_steps)
-    timing = {"drive_s": [], "plan_s": [], "replan_s": [], "render_s": 0.0, "sim_s": 0.0, "score_s": 0.0,
-              "env_s": time.perf_counter() - t0}  # env_s: creating and closing the MetaDrive env
+    timing = {
+        "drive_s": [],
+        "plan_s": [],
+        "replan_s": [],
+        "render_s": 0.0,
+        "sim_s": 0.0,
+        "score_s": 0.0,
+        "env_s": time.perf_counter() - t0,
+    }  # env_s: creating and closing the MetaDrive env
     frames = []
     try:
         t0 = time.perf_counter()
@@ -187,8 +224,9 @@ def run_scenario(scenario, settings: RuntimeSettings, link: PlannerLink | None =
         policy = env.engine.get_policy(env.agent.id)
         ground, polygons = ground_map(env, settings.lane_line_width) if (link or settings.gif) else (None, None)
         if polygons is None:
-            polygons = [np.asarray(lane.polygon, np.float64)[:, :2]
-                        for lane in env.current_map.road_network.get_all_lanes()]
+            polygons = [
+                np.asarray(lane.polygon, np.float64)[:, :2] for lane in env.current_map.road_network.get_all_lanes()
+            ]
         drivable = metrics.Drivable(polygons)
         route = metrics.Route(route_polyline(env))
         timing["reset_s"] = time.perf_counter() - t0
@@ -203,8 +241,9 @@ def run_scenario(scenario, settings: RuntimeSettings, link: PlannerLink | None =
         if link is not None:
             for k in range(warmup_steps - warmup_steps % every, n_steps + 1, every):
                 frame_steps.update(k - j * link.frame_offset_steps for j in range(link.layout.history_frames + 1))
-            link.client.start_session(session_id or scenario.id, random_seed=scenario.seed, scene_id=scenario.id,
-                                      cameras=link.cameras)
+            link.client.start_session(
+                session_id or scenario.id, random_seed=scenario.seed, scene_id=scenario.id, cameras=link.cameras
+            )
         steps = {k: [] for k in ("t", "x", "y", "yaw", "speed", "progress", "on_route", "contact", "offroad")}
         s_prev, last_sent, pending_s = 0.0, -1, 0.0
         plan_xy, cand_xy, handover_t, command = None, [], None, ""
@@ -245,11 +284,17 @@ def run_scenario(scenario, settings: RuntimeSettings, link: PlannerLink | None =
                     lo = max(0, last_sent)
                     yaw_rate = float(metrics.wrap(yaw - prev_yaw)) * SIM_HZ
                     vx, vy = _rig_frame(ego.velocity, yaw)
-                    poses = [(round(steps["t"][i] * 1e6), steps["x"][i], steps["y"][i], 0.0, steps["yaw"][i])
-                             for i in range(lo, k + 1)]
-                    c.submit_egomotion(uuid, poses=poses, linear_velocity=(vx, vy, 0.0),
-                                       linear_acceleration=((speed - prev_speed) * SIM_HZ, speed * yaw_rate, 0.0),
-                                       angular_velocity=(0.0, 0.0, yaw_rate))
+                    poses = [
+                        (round(steps["t"][i] * 1e6), steps["x"][i], steps["y"][i], 0.0, steps["yaw"][i])
+                        for i in range(lo, k + 1)
+                    ]
+                    c.submit_egomotion(
+                        uuid,
+                        poses=poses,
+                        linear_velocity=(vx, vy, 0.0),
+                        linear_acceleration=((speed - prev_speed) * SIM_HZ, speed * yaw_rate, 0.0),
+                        angular_velocity=(0.0, 0.0, yaw_rate),
+                    )
                     last_sent = k
                     anchor = route_anchor_point(ego, link.layout.route_anchor)
                     waypoints = route_waypoints(route, s_prev, (x, y, yaw), settings.route_ahead_m, anchor)
@@ -264,19 +309,33 @@ def run_scenario(scenario, settings: RuntimeSettings, link: PlannerLink | None =
                         timing["drive_s"].append(r.latency_s), timing["plan_s"].append(r.plan_s)
                         timing["replan_s"].append(e2e)
                     elif handover_t is None and k * SIM_DT > warmup_s + settings.ready_grace_s:
-                        raise RuntimeError(f"{scenario.id}: the planner server is still not ready "
-                                           f"{k * SIM_DT:.1f} s into the scenario: {r.reason}")
+                        raise RuntimeError(
+                            f"{scenario.id}: the planner server is still not ready "
+                            f"{k * SIM_DT:.1f} s into the scenario: {r.reason}"
+                        )
                 policy.override = controller.act(t_us, (x, y, yaw), speed) if controller.plan is not None else None
             if topdown is not None and k % settings.gif_every == 0:
-                frames.append(topdown.draw(ground, (x, y, yaw, length, width), traffic, route.points, plan_xy,
-                                           cand_xy, f"{scenario.id} t={k * SIM_DT:4.1f}s v={speed:4.1f}m/s {command}",
-                                           steps["contact"][-1], steps["offroad"][-1]))
+                frames.append(
+                    topdown.draw(
+                        ground,
+                        (x, y, yaw, length, width),
+                        traffic,
+                        route.points,
+                        plan_xy,
+                        cand_xy,
+                        f"{scenario.id} t={k * SIM_DT:4.1f}s v={speed:4.1f}m/s {command}",
+                        steps["contact"][-1],
+                        steps["offroad"][-1],
+                    )
+                )
             prev_speed, prev_yaw = speed, yaw
             tsim = time.perf_counter()
             _, _, terminated, truncated, info = env.step([0.0, 0.0])  # the policy (IDM or the handover) acts
             timing["sim_s"] += time.perf_counter() - tsim
             if terminated:  # MetaDrive ends an episode at the destination or on hitting a building
-                ended = "destination" if info.get("arrive_dest") else "building" if info.get("crash_building") else "ended"
+                ended = (
+                    "destination" if info.get("arrive_dest") else "building" if info.get("crash_building") else "ended"
+                )
         if link is not None:
             link.client.close_session(session_id or scenario.id)
     finally:
@@ -288,4 +347,3 @@ def run_scenario(scenario, settings: RuntimeSettings, link: PlannerLink | None =
     summary["handover_t"] = handover_t
     summary["drives"] = len(timing["drive_s"])
     return Rollout(scenario.id, summary, steps, timing, frames)
-

@@ -34,8 +34,9 @@ def score(params, planners: dict[str, str], scenarios: str, output: str, workers
     from lapla.closed_loop.shard import run_in_processes, write_rows
 
     rows = {k: v for k, v in planners.items() if k != EXPERT}
-    run_params = params.model_copy(update={"scenarios": str(scenarios), "planners": rows, "shards": workers,
-                                           "workers": 1, "gif_scenarios": []})  # the pool below is the parallelism
+    run_params = params.model_copy(
+        update={"scenarios": str(scenarios), "planners": rows, "shards": workers, "workers": 1, "gif_scenarios": []}
+    )  # the pool below is the parallelism
     out = Path(output)
     jobs = [(run_params, row, shard, out / "shards") for row in planners for shard in range(workers)]
     results = run_in_processes(_shard, [(job,) for job in jobs], processes=workers)

@@ -22,15 +22,41 @@ from lapla.closed_loop import scenarios as scenario_file
 from lapla.closed_loop.runtime import SIM_DT, PlannerLink, RuntimeSettings, camera_map_arg, planner_layout, run_scenario
 from lapla.config.eval_closed import EXPERT
 
-COLUMNS = ("planner", "scenario", "map", "map_seed", "traffic_density", "duration_s", "route_m", "success",
-           "fault_collision", "contact", "fault_collision_t", "rear_ended", "offroad", "offroad_t", "progress_m",
-           "route_completion", "finished", "jerk", "jerk_max", "lateral_acceleration", "lateral_acceleration_max",
-           "mean_speed", "ended", "handover_t", "drives", "planner_fps", "wall_s")
+COLUMNS = (
+    "planner",
+    "scenario",
+    "map",
+    "map_seed",
+    "traffic_density",
+    "duration_s",
+    "route_m",
+    "success",
+    "fault_collision",
+    "contact",
+    "fault_collision_t",
+    "rear_ended",
+    "offroad",
+    "offroad_t",
+    "progress_m",
+    "route_completion",
+    "finished",
+    "jerk",
+    "jerk_max",
+    "lateral_acceleration",
+    "lateral_acceleration_max",
+    "mean_speed",
+    "ended",
+    "handover_t",
+    "drives",
+    "planner_fps",
+    "wall_s",
+)
 
 
 def settings_from(params, scenario_set) -> RuntimeSettings:
-    return RuntimeSettings(warmup_s=scenario_set.warmup_s, replan_hz=params.replan_hz,
-                           gains=params.controller, gif_every=params.gif_every)
+    return RuntimeSettings(
+        warmup_s=scenario_set.warmup_s, replan_hz=params.replan_hz, gains=params.controller, gif_every=params.gif_every
+    )
 
 
 def run_shard(params, row: str, shard: int, out_dir: str | Path, gif_dir: str | Path, progress: bool = True) -> dict:
@@ -52,13 +78,22 @@ def run_shard(params, row: str, shard: int, out_dir: str | Path, gif_dir: str | 
     if n == 1:
         parts = [drive_part(params, row, todo, str(gif_dir), progress, 0)]
     else:
-        parts = run_in_processes(drive_part, [(params, row, todo[w::n], str(gif_dir), progress, w) for w in range(n)],
-                                 initializer=_worker_init)
+        parts = run_in_processes(
+            drive_part,
+            [(params, row, todo[w::n], str(gif_dir), progress, w) for w in range(n)],
+            initializer=_worker_init,
+        )
     done = {sid: (r, t) for part in parts for sid, r, t in part["scenarios"]}
     rows = [done[sid][0] for sid in todo]
-    timing = {"row": row, "shard": shard, "scenarios": todo, "workers": n,
-              "scenario_file_version": scenario_set.version, "planner": parts[0]["planner"],
-              "planner_digest": parts[0]["planner_digest"]}
+    timing = {
+        "row": row,
+        "shard": shard,
+        "scenarios": todo,
+        "workers": n,
+        "scenario_file_version": scenario_set.version,
+        "planner": parts[0]["planner"],
+        "planner_digest": parts[0]["planner_digest"],
+    }
     for key in ("drive_s", "plan_s", "replan_s"):
         timing[key] = [v for sid in todo for v in done[sid][1][key]]
     for key in ("render_s", "sim_s", "score_s", "reset_s", "env_s"):
@@ -119,29 +154,48 @@ def drive_part(params, row: str, scenario_ids: list[str], gif_dir: str, progress
     out = {"scenarios": [], "planner": None, "planner_digest": None, "server_start_s": 0.0}
 
     def drive_all(link):
-        bar = tqdm([by_id[i] for i in scenario_ids], desc=f"eval_closed {row} [{position}]", unit="scenario",
-                   disable=not progress, position=position)
+        bar = tqdm(
+            [by_id[i] for i in scenario_ids],
+            desc=f"eval_closed {row} [{position}]",
+            unit="scenario",
+            disable=not progress,
+            position=position,
+        )
         for scn in bar:
             t0 = time.perf_counter()
             run_settings = dataclasses.replace(settings, gif=scn.id in params.gif_scenarios)
             r = run_scenario(scn, run_settings, link, session_id=f"{row}-{scn.id}")
             wall = time.perf_counter() - t0
             fps = len(r.timing["replan_s"]) / sum(r.timing["replan_s"]) if r.timing["replan_s"] else None
-            out["scenarios"].append((scn.id, {
-                "planner": row, "scenario": scn.id, "map": scn.map, "map_seed": scn.map_seed,
-                "traffic_density": scn.traffic_density, "duration_s": scn.duration_s, **r.summary,
-                "planner_fps": fps, "wall_s": wall}, r.timing))
+            out["scenarios"].append(
+                (
+                    scn.id,
+                    {
+                        "planner": row,
+                        "scenario": scn.id,
+                        "map": scn.map,
+                        "map_seed": scn.map_seed,
+                        "traffic_density": scn.traffic_density,
+                        "duration_s": scn.duration_s,
+                        **r.summary,
+                        "planner_fps": fps,
+                        "wall_s": wall,
+                    },
+                    r.timing,
+                )
+            )
             if r.frames:
                 write_gif(r.frames, Path(gif_dir) / f"{scn.id}.gif", SIM_DT * settings.gif_every)
             s = r.summary
-            bar.set_postfix_str(f"{scn.id}: RC {s['route_completion']:.0f}% FC {int(s['fault_collision'])} "
-                                f"OR {int(s['offroad'])}")
+            bar.set_postfix_str(
+                f"{scn.id}: RC {s['route_completion']:.0f}% FC {int(s['fault_collision'])} OR {int(s['offroad'])}"
+            )
 
     if row == EXPERT:
         drive_all(None)
         return out
-    from lapla.serve.client import DriverClient, ServerProcess
     from lapla.eval.baseline_planner import resolve  # a VLA planner or a baseline artifact
+    from lapla.serve.client import DriverClient, ServerProcess
     from lapla.vla.planner import artifact_digest
 
     planner_dir = resolve(params.planners[row])
@@ -150,8 +204,12 @@ def drive_part(params, row: str, scenario_ids: list[str], gif_dir: str, progress
     # the server takes ~10 s to come up (torch, the planner): import MetaDrive (~4 s) meanwhile
     warm = threading.Thread(target=importlib.import_module, args=("metadrive.envs",), daemon=True)
     warm.start()
-    server = ServerProcess(planner_dir, host="127.0.0.1", port=0,  # under the harness's camera ids
-                           extra_args=["--camera-map", camera_map_arg(planner_layout(planner_dir))])
+    server = ServerProcess(
+        planner_dir,
+        host="127.0.0.1",
+        port=0,  # under the harness's camera ids
+        extra_args=["--camera-map", camera_map_arg(planner_layout(planner_dir))],
+    )
     try:  # not `with`: an interrupt while the server starts up must stop it too
         server.start()
         warm.join()

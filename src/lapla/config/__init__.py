@@ -77,7 +77,6 @@ class BaseParams(Section):
     reports_dir: str = "reports"
 
 
-
 def section_model(name: str) -> type[Section]:
     """The Params model of stage ``name`` (``base`` or a module ``lapla.config.<name>``)."""
     if name == "base":

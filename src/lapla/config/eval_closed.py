@@ -60,7 +60,9 @@ class Params(Section):
             raise KeyValueError("default", self.default, f"must be one of the planners {sorted(self.planners)}")
         every = 10.0 / self.replan_hz
         if abs(every - round(every)) > 1e-6:
-            raise KeyValueError("replan_hz", self.replan_hz, "must divide the simulator's 10 Hz (10, 5, 2.5, 2, 1, ...)")
+            raise KeyValueError(
+                "replan_hz", self.replan_hz, "must divide the simulator's 10 Hz (10, 5, 2.5, 2, 1, ...)"
+            )
         return self
 
     def rows(self) -> list[str]:

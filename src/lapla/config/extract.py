@@ -104,5 +104,7 @@ class Params(Section):
         if len(set(names)) != len(names):
             raise KeyValueError("cameras", names, "camera names must be unique")
         if self.source == "nuscenes" and not self.nuscenes.dataroot:
-            raise KeyValueError("nuscenes.dataroot", self.nuscenes.dataroot, "source is 'nuscenes' but nuscenes.dataroot is not set")
+            raise KeyValueError(
+                "nuscenes.dataroot", self.nuscenes.dataroot, "source is 'nuscenes' but nuscenes.dataroot is not set"
+            )
         return self

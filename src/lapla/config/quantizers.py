@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Annotated
-
 from pydantic import Field
 
 from lapla.config import PosInt, Section
-
 from lapla.config.prior import CodebookSize
 
 
@@ -18,7 +15,8 @@ class Params(Section):
     steps: PosInt = 500  # training steps of each learned variant
     flat_sizes: list[CodebookSize] = Field([96, 192, 384], min_length=3, max_length=3)
     residual_sizes: list[list[CodebookSize]] = Field(
-        [[16, 16, 32, 32], [32, 32, 64, 64], [64, 64, 128, 128]], min_length=3, max_length=3)
+        [[16, 16, 32, 32], [32, 32, 64, 64], [64, 64, 128, 128]], min_length=3, max_length=3
+    )
     kdisk_samples: int = Field(8000, ge=100, le=10_000_000)
     spiral_steps: int = Field(40, ge=12, le=1000)
     workers: int = Field(2, ge=1, le=64)  # processes over the 12 fits (a fit's result does not depend on it)

@@ -43,7 +43,7 @@ class BackboneParams(Section):
         if self.hidden_size % self.num_heads:
             raise KeyValueError("num_heads", self.num_heads, f"must divide hidden_size {self.hidden_size}")
         if self.image_size % (2 ** (self.vq_levels - 1)):
-            raise KeyValueError("image_size", self.image_size, f"must be a multiple of 2^(vq_levels-1)")
+            raise KeyValueError("image_size", self.image_size, "must be a multiple of 2^(vq_levels-1)")
         return self
 
 
@@ -90,8 +90,10 @@ class Params(Section):
     vqa_weight: float = Field(0.1, ge=0, le=100)  # lambda
     vqa_pairs: int = Field(1, ge=1, le=16)  # QA pairs in the suffix of one sample
     vqa_max_tokens: int = Field(48, ge=4, le=4096)
-    instruction: str = ("Command: {command}. Plan the next {seconds:g} seconds: avoid collisions, "
-                        "obey the traffic rules, and keep the trajectory kinematically feasible.")
+    instruction: str = (
+        "Command: {command}. Plan the next {seconds:g} seconds: avoid collisions, "
+        "obey the traffic rules, and keep the trajectory kinematically feasible."
+    )
     hidden_mult: int = Field(2, ge=1, le=16)  # width of phi_hist / phi_fut / the M1 head, x hidden
     kdisk_size: int = Field(128, ge=2, le=65536)  # ar_tokens: action vocabulary
     kdisk_corpus: Literal["prior", "frames"] = "prior"  # ar_tokens: K-Disk fitted on the prior's training
@@ -106,9 +108,12 @@ class Params(Section):
     @model_validator(mode="after")
     def _check_precision(self):
         if self.strategy == "deepspeed" and self.train.precision == "bf16-mixed":
-            raise KeyValueError("train.precision", self.train.precision,
-                                "DeepSpeed's bf16 mode casts the whole model to bf16 (fp32 master weights are its "
-                                "own): use bf16-true with vla.strategy = deepspeed")
+            raise KeyValueError(
+                "train.precision",
+                self.train.precision,
+                "DeepSpeed's bf16 mode casts the whole model to bf16 (fp32 master weights are its "
+                "own): use bf16-true with vla.strategy = deepspeed",
+            )
         return self
 
     @property

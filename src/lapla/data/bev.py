@@ -85,7 +85,9 @@ def rasterize_boxes(boxes: np.ndarray, size: int = GRID_SIZE, res: float = GRID_
     exactly the cells whose centre lies inside a box (edges included)."""
     grid = np.zeros((size, size), bool)
     xs, ys = cell_centres(size, res)
-    for x, y, heading, length, width in np.asarray(boxes, np.float64).reshape(-1, np.shape(boxes)[-1] if np.ndim(boxes) > 1 else 5)[:, :5]:
+    for x, y, heading, length, width in np.asarray(boxes, np.float64).reshape(
+        -1, np.shape(boxes)[-1] if np.ndim(boxes) > 1 else 5
+    )[:, :5]:
         reach = 0.5 * np.hypot(length, width)
         rows = np.flatnonzero(np.abs(xs - x) <= reach)
         cols = np.flatnonzero(np.abs(ys - y) <= reach)

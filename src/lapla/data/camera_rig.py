@@ -70,9 +70,7 @@ _UNIT_CORNERS = np.array(
     ]
 )
 # The 12 cuboid edges as (start corner, end corner): bottom ring, top ring, verticals.
-_EDGES = np.array(
-    [[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]]
-)
+_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]])
 
 
 @dataclass(frozen=True)

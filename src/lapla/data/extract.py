@@ -28,8 +28,8 @@ from lapla.data.camera_rig import CameraSpec
 from lapla.data.images import decode_image
 from lapla.data.schema import Frame, Layout
 from lapla.data.shards import FrameShardWriter, write_manifest, write_trajectories
-from lapla.io import atomic_directory
 from lapla.data.sources import bicycle
+from lapla.io import atomic_directory
 
 SAMPLE_EVERY = 37  # every 37th kept frame goes into the report's grid, until it has grid_views
 REJECT_REASONS = ("non_finite_pose", "missing_image", "undecodable_image", "non_monotonic_timestamp")
@@ -42,8 +42,17 @@ class ExtractError(RuntimeError):
 def camera_specs(params: ExtractParams) -> list[CameraSpec]:
     lay = params.layout
     return [
-        CameraSpec(name=c.name, width=lay.image_width, height=lay.image_height, fov_deg=c.fov_deg,
-                   x=c.x, y=c.y, z=c.z, yaw_deg=c.yaw_deg, pitch_deg=c.pitch_deg)
+        CameraSpec(
+            name=c.name,
+            width=lay.image_width,
+            height=lay.image_height,
+            fov_deg=c.fov_deg,
+            x=c.x,
+            y=c.y,
+            z=c.z,
+            yaw_deg=c.yaw_deg,
+            pitch_deg=c.pitch_deg,
+        )
         for c in params.cameras
     ]
 
@@ -58,16 +67,27 @@ def make_layout(params: ExtractParams) -> Layout:
         specs = camera_specs(params)
         cameras, rig = tuple(s.name for s in specs), {s.name: s.to_dict() for s in specs}
         anchor = params.metadrive.route_anchor
-    return Layout(cameras=cameras, history_frames=lay.history_frames, history_steps=lay.history_steps,
-                  future_steps=lay.future_steps, dt=lay.dt, image_width=lay.image_width,
-                  image_height=lay.image_height, rig=rig, route_anchor=anchor)
+    return Layout(
+        cameras=cameras,
+        history_frames=lay.history_frames,
+        history_steps=lay.history_steps,
+        future_steps=lay.future_steps,
+        dt=lay.dt,
+        image_width=lay.image_width,
+        image_height=lay.image_height,
+        rig=rig,
+        route_anchor=anchor,
+    )
 
 
 def reject_reason(frame: Frame, layout: Layout, last_timestamp: dict[str, int]) -> str | None:
     """Why a frame must not be written, or None. ``last_timestamp`` maps scene -> the previous
     kept frame's timestamp (frames of a scene must come in strictly increasing time)."""
-    numbers = [frame.ego_history[frame.history_valid], frame.ego_future[frame.future_valid],
-               np.array([frame.speed, frame.acceleration])]
+    numbers = [
+        frame.ego_history[frame.history_valid],
+        frame.ego_future[frame.future_valid],
+        np.array([frame.speed, frame.acceleration]),
+    ]
     if not all(np.isfinite(a).all() for a in numbers):
         return "non_finite_pose"
     expected = (layout.history_frames + 1) * len(layout.cameras)
@@ -84,8 +104,9 @@ def reject_reason(frame: Frame, layout: Layout, last_timestamp: dict[str, int]) 
     return None
 
 
-def source_frames(params: ExtractParams, base: BaseParams, layout: Layout, counts: collections.Counter,
-                  trajectories: list[dict]) -> Iterator[Frame]:
+def source_frames(
+    params: ExtractParams, base: BaseParams, layout: Layout, counts: collections.Counter, trajectories: list[dict]
+) -> Iterator[Frame]:
     """The configured source's frames; its own ego trajectories are appended to ``trajectories``."""
     if params.source == "metadrive":
         from lapla.data.sources import metadrive
@@ -139,10 +160,22 @@ def run(params: ExtractParams, base: BaseParams) -> dict:
         bp = params.bicycle
         bicycle_rows = write_trajectories(
             out / "trajectories" / "bicycle.parquet",
-            tqdm(bicycle.iter_trajectories(bp.trajectories, bp.steps, layout.dt, seed=base.seed, wheelbase=bp.wheelbase,
-                                           max_speed=bp.max_speed, max_accel=bp.max_accel,
-                                           max_steer_deg=bp.max_steer_deg, val_share=bp.val_share),
-                 total=bp.trajectories, desc="bicycle rollouts", unit="traj"),
+            tqdm(
+                bicycle.iter_trajectories(
+                    bp.trajectories,
+                    bp.steps,
+                    layout.dt,
+                    seed=base.seed,
+                    wheelbase=bp.wheelbase,
+                    max_speed=bp.max_speed,
+                    max_accel=bp.max_accel,
+                    max_steer_deg=bp.max_steer_deg,
+                    val_share=bp.val_share,
+                ),
+                total=bp.trajectories,
+                desc="bicycle rollouts",
+                unit="traj",
+            ),
         )
         report = {
             "source": params.source,

@@ -20,8 +20,10 @@ def bev_image(frame: Frame, layout: Layout, size: int) -> np.ndarray:
     img[frame.occupancy[0, 0]] = (220, 40, 40)
     img[frame.occupancy[0, 1]] = (250, 160, 20)
     img = np.ascontiguousarray(img[::-1])  # the grid's rows grow forward: flip to show forward up
-    for poses, valid, colour in ((frame.ego_history, frame.history_valid, (60, 120, 255)),
-                                 (frame.ego_future, frame.future_valid, (40, 220, 80))):
+    for poses, valid, colour in (
+        (frame.ego_history, frame.history_valid, (60, 120, 255)),
+        (frame.ego_future, frame.future_valid, (40, 220, 80)),
+    ):
         for col, row in ego_to_grid(poses[valid][:, :2], g, layout.grid_resolution):
             cv2.circle(img, (int(col), int(g - row)), 2, colour, -1)
     return cv2.resize(img, (size, size), interpolation=cv2.INTER_NEAREST)

@@ -69,8 +69,10 @@ class Route:
             q = np.clip(q, 0.0, self.length)
         out = np.c_[np.interp(q, self.s, self.points[:, 0]), np.interp(q, self.s, self.points[:, 1])]
         if extend:
-            for mask, base, seg, ref in ((q > self.length, self.points[-1], self._seg[-1] / self._len[-1], self.length),
-                                         (q < 0.0, self.points[0], self._seg[0] / self._len[0], 0.0)):
+            for mask, base, seg, ref in (
+                (q > self.length, self.points[-1], self._seg[-1] / self._len[-1], self.length),
+                (q < 0.0, self.points[0], self._seg[0] / self._len[0], 0.0),
+            ):
                 out[mask] = base + (q[mask] - ref)[:, None] * seg
         return out
 

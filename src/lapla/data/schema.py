@@ -187,8 +187,10 @@ class Frame:
         _check(self, "agents", len(self.agents), f + 1)
         for t, boxes in enumerate(self.agents):
             if np.ndim(boxes) != 2 or np.shape(boxes)[1] != len(AGENT_FIELDS):
-                raise ValueError(f"{self.sample_id}: agents[{t}] has shape {np.shape(boxes)}, the layout needs "
-                                 f"(K, {len(AGENT_FIELDS)}) boxes {AGENT_FIELDS}")
+                raise ValueError(
+                    f"{self.sample_id}: agents[{t}] has shape {np.shape(boxes)}, the layout needs "
+                    f"(K, {len(AGENT_FIELDS)}) boxes {AGENT_FIELDS}"
+                )
         _check(self, "occupancy", self.occupancy.shape, (f, 2, g, g))
         _check(self, "drivable", self.drivable.shape, (g, g))
         _check(self, "route", np.shape(self.route), (ROUTE_POINTS, 2))

@@ -88,8 +88,10 @@ def _reading(path: Path):
     except (pa.ArrowException, OSError) as e:
         if isinstance(e, FileNotFoundError):
             raise
-        raise DamagedFile(f"{path}: not a readable Parquet shard ({type(e).__name__}: {e}); restore the dataset "
-                          "(`dvc checkout data/extract`, or `dvc repro -f extract`)") from None
+        raise DamagedFile(
+            f"{path}: not a readable Parquet shard ({type(e).__name__}: {e}); restore the dataset "
+            "(`dvc checkout data/extract`, or `dvc repro -f extract`)"
+        ) from None
 
 
 def verify_manifest(root: str | Path) -> None:
@@ -109,8 +111,10 @@ def verify_manifest(root: str | Path) -> None:
         if rel not in files or rel not in found:
             raise DamagedFile(f"{root / rel}: {'not in' if rel not in files else 'missing, listed in'} {manifest.name}")
         if file_sha256(root / rel) != files[rel]:
-            raise DamagedFile(f"{root / rel}: its sha256 differs from {manifest.name} (a truncated or corrupted file); "
-                              "restore the dataset (`dvc checkout data/extract`, or `dvc repro -f extract`)")
+            raise DamagedFile(
+                f"{root / rel}: its sha256 differs from {manifest.name} (a truncated or corrupted file); "
+                "restore the dataset (`dvc checkout data/extract`, or `dvc repro -f extract`)"
+            )
 
 
 def read_layout(path: str | Path) -> Layout:
@@ -158,10 +162,7 @@ def write_manifest(root: str | Path, info: dict) -> dict:
     ``dataset_digest`` is the sha256 of the sorted (relative path, file sha256) list: equal
     digests mean byte-identical datasets."""
     root = Path(root)
-    files = {
-        str(p.relative_to(root)): file_sha256(p)
-        for p in sorted(root.rglob("*.parquet"))
-    }
+    files = {str(p.relative_to(root)): file_sha256(p) for p in sorted(root.rglob("*.parquet"))}
     digest = hashlib.sha256(json.dumps(sorted(files.items())).encode()).hexdigest()
     manifest = {**info, "files": files, "dataset_digest": digest}
     with atomic_file(root / "manifest.json") as f:

@@ -43,9 +43,16 @@ def templated_vqa(
     pedestrians = agents[agents[:, 7] == CATEGORY_PEDESTRIAN]
     near_peds = int(np.sum(np.hypot(pedestrians[:, 0], pedestrians[:, 1]) < 20.0)) if len(pedestrians) else 0
     pairs.append(("How many pedestrians are within 20 meters?", f"{near_peds}."))
-    pairs.append(("How many vehicles are within 30 meters?", f"{int(np.sum(np.hypot(vehicles[:, 0], vehicles[:, 1]) < 30.0))}."))
+    pairs.append(
+        ("How many vehicles are within 30 meters?", f"{int(np.sum(np.hypot(vehicles[:, 0], vehicles[:, 1]) < 30.0))}.")
+    )
     if lane_count is not None:
         pairs.append(("How many lanes does the current road have?", f"{lane_count}."))
-    pairs.append(("What is the navigation command?", f"Go {COMMANDS[command]}." if command == 1 else f"Turn {COMMANDS[command]}."))
+    pairs.append(
+        (
+            "What is the navigation command?",
+            f"Go {COMMANDS[command]}." if command == 1 else f"Turn {COMMANDS[command]}.",
+        )
+    )
     pairs.append(("What is the ego vehicle's speed?", f"About {speed:.0f} meters per second."))
     return pairs

@@ -49,8 +49,10 @@ def pin_accelerator(name: str, strategy: str) -> None:
 
         current = real_accelerator.ds_accelerator
         if current is not None and current.device_name() != name:
-            raise RuntimeError(f"deepspeed was imported with the {current.device_name()!r} accelerator before "
-                               f"{strategy} was built; set DS_ACCELERATOR={name} before importing deepspeed")
+            raise RuntimeError(
+                f"deepspeed was imported with the {current.device_name()!r} accelerator before "
+                f"{strategy} was built; set DS_ACCELERATOR={name} before importing deepspeed"
+            )
 
 
 def use_cpu_accelerator() -> None:
@@ -88,12 +90,23 @@ def forget_process_groups() -> None:
 
     if dist.is_available() and dist.is_initialized():
         dist.destroy_process_group()
-    for name in ("_WORLD_GROUP", "_ZERO_PARAM_INTRA_PARALLEL_GROUP", "_DATA_PARALLEL_GROUP", "_MODEL_PARALLEL_GROUP",
-                 "_TENSOR_MODEL_PARALLEL_GROUP", "mpu"):
+    for name in (
+        "_WORLD_GROUP",
+        "_ZERO_PARAM_INTRA_PARALLEL_GROUP",
+        "_DATA_PARALLEL_GROUP",
+        "_MODEL_PARALLEL_GROUP",
+        "_TENSOR_MODEL_PARALLEL_GROUP",
+        "mpu",
+    ):
         if hasattr(groups, name):
             setattr(groups, name, None)
-    for name in ("_EXPERT_PARALLEL_GROUP", "_EXPERT_PARALLEL_GROUP_RANKS", "_EXPERT_DATA_PARALLEL_GROUP",
-                 "_EXPERT_DATA_PARALLEL_GROUP_RANKS", "_ALL_TO_ALL_GROUP"):
+    for name in (
+        "_EXPERT_PARALLEL_GROUP",
+        "_EXPERT_PARALLEL_GROUP_RANKS",
+        "_EXPERT_DATA_PARALLEL_GROUP",
+        "_EXPERT_DATA_PARALLEL_GROUP_RANKS",
+        "_ALL_TO_ALL_GROUP",
+    ):
         if isinstance(getattr(groups, name, None), dict):
             getattr(groups, name).clear()
 
@@ -114,21 +127,32 @@ class DeepSpeedCPUStrategy(DeepSpeedStrategy):
 
     strategy_name = "deepspeed_cpu"
 
-    def __init__(self, *args: Any, stage: int = 2, overlap_comm: bool = False, skip_shm_comm: bool = True,
-                 single_file: bool = True, process_group_backend: str = "gloo", **kwargs: Any) -> None:
+    def __init__(
+        self,
+        *args: Any,
+        stage: int = 2,
+        overlap_comm: bool = False,
+        skip_shm_comm: bool = True,
+        single_file: bool = True,
+        process_group_backend: str = "gloo",
+        **kwargs: Any,
+    ) -> None:
         if stage not in (2, 3):
             raise ValueError(f"DeepSpeedCPUStrategy supports ZeRO stage 2 or 3, not {stage}")
         use_cpu_accelerator()
-        super().__init__(*args, stage=stage, overlap_comm=overlap_comm,
-                         process_group_backend=process_group_backend, **kwargs)
+        super().__init__(
+            *args, stage=stage, overlap_comm=overlap_comm, process_group_backend=process_group_backend, **kwargs
+        )
         self.skip_shm_comm = skip_shm_comm
         self.single_file = single_file
 
     # ---- environment: DeepSpeedStrategy.setup_environment would refuse a non-CUDA accelerator
     def setup_environment(self) -> None:
         if not isinstance(self.accelerator, CPUAccelerator):
-            raise RuntimeError(f"{type(self).__name__} runs on the CPU accelerator, not "
-                               f"{type(self.accelerator).__name__}; use DeepSpeedStrategy on CUDA")
+            raise RuntimeError(
+                f"{type(self).__name__} runs on the CPU accelerator, not "
+                f"{type(self.accelerator).__name__}; use DeepSpeedStrategy on CUDA"
+            )
         DDPStrategy.setup_environment(self)  # the accelerator's device setup, then setup_distributed()
 
     # ---- distributed: no device-index check (CPU devices have none), gloo process group
@@ -209,11 +233,16 @@ class DeepSpeedCPUStrategy(DeepSpeedStrategy):
         engine = self.deepspeed_engine
         (state,) = checkpoint["optimizer_states"]
         if "zero_partitions" not in state:
-            raise RuntimeError("the checkpoint's optimizer state is not DeepSpeedCPUStrategy's (no "
-                               "'zero_partitions'): it was written by another strategy")
+            raise RuntimeError(
+                "the checkpoint's optimizer state is not DeepSpeedCPUStrategy's (no "
+                "'zero_partitions'): it was written by another strategy"
+            )
         parts = state["zero_partitions"]
         if len(parts) != self.world_size:
-            raise RuntimeError(f"the checkpoint holds {len(parts)} ZeRO partitions, this run has "
-                               f"{self.world_size} processes: resume with the same number")
-        engine.optimizer.load_state_dict(parts, load_optimizer_states=True,
-                                         load_from_fp32_weights=engine.zero_load_from_fp32_weights())
+            raise RuntimeError(
+                f"the checkpoint holds {len(parts)} ZeRO partitions, this run has "
+                f"{self.world_size} processes: resume with the same number"
+            )
+        engine.optimizer.load_state_dict(
+            parts, load_optimizer_states=True, load_from_fp32_weights=engine.zero_load_from_fp32_weights()
+        )

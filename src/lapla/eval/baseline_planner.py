@@ -105,8 +105,12 @@ def export_baseline(name: str, layout, directory: str | Path, mlp=None, info: di
             if mlp.future_steps != layout.future_steps:
                 raise ValueError(f"the MLP plans {mlp.future_steps} steps, the layout {layout.future_steps}")
             first = mlp.net[0]
-            config["ego_mlp"] = {**config.get("ego_mlp", {}), "d_in": int(first.in_features),
-                                 "hidden": int(first.out_features), "future_steps": int(mlp.future_steps)}
+            config["ego_mlp"] = {
+                **config.get("ego_mlp", {}),
+                "d_in": int(first.in_features),
+                "hidden": int(first.out_features),
+                "future_steps": int(mlp.future_steps),
+            }
             save_file({k: v.detach().contiguous().cpu() for k, v in mlp.state_dict().items()}, str(tmp / WEIGHTS))
         (tmp / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True, default=str))
     return config

@@ -34,8 +34,13 @@ class EgoMLP(nn.Module):
     def __init__(self, d_in: int, future_steps: int, hidden: int):
         super().__init__()
         self.future_steps = future_steps
-        self.net = nn.Sequential(nn.Linear(d_in, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, future_steps * 2))
+        self.net = nn.Sequential(
+            nn.Linear(d_in, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, future_steps * 2),
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x).view(-1, self.future_steps, 2)

@@ -68,10 +68,16 @@ def load_arrays(input_npz: str) -> dict:
         raise ValueError(f"{input_npz}: missing array(s) {missing}; found {sorted(arrays)}")
     unknown = sorted(set(arrays) - set(REQUIRED) - set(OPTIONAL))
     if unknown:
-        raise ValueError(f"{input_npz}: unknown array(s) {unknown}; expected {list(REQUIRED)} and optionally {list(OPTIONAL)}")
+        raise ValueError(
+            f"{input_npz}: unknown array(s) {unknown}; expected {list(REQUIRED)} and optionally {list(OPTIONAL)}"
+        )
     checked = open_loop.check_inputs(
-        arrays["pred_xy"], arrays["gt_xy"], arrays["gt_mask"], arrays["occupancy"],
-        candidates=arrays.get("candidates"), occupancy_stp3=arrays.get("occupancy_stp3"),
+        arrays["pred_xy"],
+        arrays["gt_xy"],
+        arrays["gt_mask"],
+        arrays["occupancy"],
+        candidates=arrays.get("candidates"),
+        occupancy_stp3=arrays.get("occupancy_stp3"),
     )
     for name in ("occupancy", "occupancy_stp3"):
         if checked[name] is not None:
@@ -85,8 +91,12 @@ def run(input_npz: str, output_json: str) -> int:
     try:
         x = load_arrays(input_npz)
         result = open_loop.evaluate(
-            x["pred_xy"], x["gt_xy"], x["gt_mask"], x["occupancy"],
-            candidates=x["candidates"], occupancy_stp3=x["occupancy_stp3"],
+            x["pred_xy"],
+            x["gt_xy"],
+            x["gt_mask"],
+            x["occupancy"],
+            candidates=x["candidates"],
+            occupancy_stp3=x["occupancy_stp3"],
         )
     except ValueError as e:
         print(f"lapla eval metrics: error: {e}", file=sys.stderr)
@@ -98,8 +108,12 @@ def run(input_npz: str, output_json: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="lapla eval metrics", description="Open-loop planning metrics (L2, collision) of an .npz of trajectories.")
-    parser.add_argument("--input", required=True, help="input .npz (pred_xy, gt_xy, gt_mask, occupancy[, occupancy_stp3, candidates])")
+    parser = argparse.ArgumentParser(
+        prog="lapla eval metrics", description="Open-loop planning metrics (L2, collision) of an .npz of trajectories."
+    )
+    parser.add_argument(
+        "--input", required=True, help="input .npz (pred_xy, gt_xy, gt_mask, occupancy[, occupancy_stp3, candidates])"
+    )
     parser.add_argument("--output", required=True, help="output .json")
     args = parser.parse_args(argv)
     return run(args.input, args.output)

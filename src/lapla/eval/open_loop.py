@@ -245,7 +245,9 @@ def _as_float(name: str, a, shape: tuple) -> np.ndarray:
     arr = arr.astype(np.float64)
     if not np.isfinite(arr).all():
         bad = np.argwhere(~np.isfinite(arr))[0]
-        raise ValueError(f"{name}: non-finite value (NaN or inf) at index {tuple(int(i) for i in bad)}, shape {arr.shape}")
+        raise ValueError(
+            f"{name}: non-finite value (NaN or inf) at index {tuple(int(i) for i in bad)}, shape {arr.shape}"
+        )
     return arr
 
 
@@ -260,7 +262,9 @@ def check_inputs(pred_xy, gt_xy, gt_mask, occupancy, candidates=None, occupancy_
     out["gt_xy"] = _as_float("gt_xy", gt_xy, (s, N_FUTURE, 2))
     mask = _as_float("gt_mask", gt_mask, (s, N_FUTURE))
     if not np.isin(mask, (0.0, 1.0)).all():
-        raise ValueError(f"gt_mask: values must be 0/1 (or bool), got {np.unique(mask)[:5].tolist()}..., shape {mask.shape}")
+        raise ValueError(
+            f"gt_mask: values must be 0/1 (or bool), got {np.unique(mask)[:5].tolist()}..., shape {mask.shape}"
+        )
     out["gt_mask"] = mask.astype(bool)
     for name, occ in (("occupancy", occupancy), ("occupancy_stp3", occupancy_stp3)):
         if occ is None:
@@ -269,7 +273,9 @@ def check_inputs(pred_xy, gt_xy, gt_mask, occupancy, candidates=None, occupancy_
         occ = np.asarray(occ)
         want = (s, N_FUTURE, GRID_SIZE, GRID_SIZE)
         if occ.shape != want:
-            raise ValueError(f"{name}: expected shape (S, {N_FUTURE}, {GRID_SIZE}, {GRID_SIZE}) with S = {s}, got {occ.shape}")
+            raise ValueError(
+                f"{name}: expected shape (S, {N_FUTURE}, {GRID_SIZE}, {GRID_SIZE}) with S = {s}, got {occ.shape}"
+            )
         if occ.dtype.kind not in "biuf":
             raise ValueError(f"{name}: expected a numeric array, got dtype {occ.dtype} with shape {occ.shape}")
         if occ.dtype.kind == "f" and not np.isfinite(occ).all():
@@ -341,14 +347,19 @@ def _block(l2_at: dict, col_at: dict) -> dict:
 def uniad_convention(l2_t, col_t) -> dict:
     """UniAD's reporting: the per-step value at t = 2, 4, 6 (1 s, 2 s, 3 s); "avg" is their mean
     ([UniAD] ``compute`` per step; AutoVLA's "UniAD's definition" table, ``value[i]``)."""
-    return _block({k: l2_t[n - 1] for k, n in HORIZON_STEPS.items()}, {k: col_t[n - 1] for k, n in HORIZON_STEPS.items()})
+    return _block(
+        {k: l2_t[n - 1] for k, n in HORIZON_STEPS.items()}, {k: col_t[n - 1] for k, n in HORIZON_STEPS.items()}
+    )
 
 
 def stp3_convention(l2_t, col_t) -> dict:
     """ST-P3's reporting: at k s, the mean of the per-step values over t = 1..2k ([ST-P3]
     ``evaluate.py``: ``PlanningMetric(n_future=2k)``, ``value.mean()``; AutoVLA's "STP3's
     definition", ``value[:i + 1].mean()``); "avg" is the mean of the three."""
-    return _block({k: np.mean(l2_t[:n]) for k, n in HORIZON_STEPS.items()}, {k: np.mean(col_t[:n]) for k, n in HORIZON_STEPS.items()})
+    return _block(
+        {k: np.mean(l2_t[:n]) for k, n in HORIZON_STEPS.items()},
+        {k: np.mean(col_t[:n]) for k, n in HORIZON_STEPS.items()},
+    )
 
 
 def any_collision_convention(collision) -> dict:

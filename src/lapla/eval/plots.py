@@ -22,7 +22,15 @@ def _xy(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def bev_panel(ax, frame: Frame, plan: np.ndarray, candidates: np.ndarray | None, title: str) -> None:
     half = frame.drivable.shape[0] * 0.25
     if frame.drivable_valid:  # the grid's rows grow forward: origin="lower" puts row 0 at the bottom
-        ax.imshow(frame.drivable, cmap="Greys", alpha=0.25, origin="lower", extent=(-half, half, -half, half), vmin=0, vmax=1.5)
+        ax.imshow(
+            frame.drivable,
+            cmap="Greys",
+            alpha=0.25,
+            origin="lower",
+            extent=(-half, half, -half, half),
+            vmin=0,
+            vmax=1.5,
+        )
     for box in box_corners(frame.agents[0][:, :5]) if len(frame.agents[0]) else []:
         ax.fill(*_xy(np.vstack([box, box[:1]])), color="tab:red", alpha=0.6)
     ego = box_corners(np.array([[0.0, 0.0, 0.0, 4.084, 1.85]]))[0]
@@ -40,11 +48,13 @@ def bev_panel(ax, frame: Frame, plan: np.ndarray, candidates: np.ndarray | None,
     ax.tick_params(labelsize=6)
 
 
-def bev_figure(frames: list[Frame], plans: list[np.ndarray], candidates: list[np.ndarray | None], title: str, path) -> None:
+def bev_figure(
+    frames: list[Frame], plans: list[np.ndarray], candidates: list[np.ndarray | None], title: str, path
+) -> None:
     cols = min(3, len(frames))
     rows = int(np.ceil(len(frames) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 4.6 * rows), squeeze=False)
-    for ax in axes.ravel()[len(frames):]:
+    for ax in axes.ravel()[len(frames) :]:
         ax.axis("off")
     for ax, frame, plan, cand in zip(axes.ravel(), frames, plans, candidates):
         bev_panel(ax, frame, plan, cand, title)

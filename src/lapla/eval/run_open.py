@@ -14,16 +14,19 @@ from lapla.eval import baselines, open_loop, plots, tables
 
 def arrays(frames: list[Frame]) -> dict:
     occ = np.stack([f.occupancy for f in frames])  # (S, F, 2, G, G): vehicles, pedestrians
-    return {"gt_xy": np.stack([f.ego_future[:, :2] for f in frames]),
-            "gt_mask": np.stack([f.future_valid for f in frames]),
-            "occupancy": occ[:, :, 0].astype(np.uint8),  # UniAD / AutoVLA: vehicles only
-            "occupancy_stp3": (occ[:, :, 0] | occ[:, :, 1]).astype(np.uint8),  # ST-P3: vehicles + pedestrians
-            "command": np.array([f.command for f in frames])}
+    return {
+        "gt_xy": np.stack([f.ego_future[:, :2] for f in frames]),
+        "gt_mask": np.stack([f.future_valid for f in frames]),
+        "occupancy": occ[:, :, 0].astype(np.uint8),  # UniAD / AutoVLA: vehicles only
+        "occupancy_stp3": (occ[:, :, 0] | occ[:, :, 1]).astype(np.uint8),  # ST-P3: vehicles + pedestrians
+        "command": np.array([f.command for f in frames]),
+    }
 
 
 def score(pred: np.ndarray, data: dict, candidates: np.ndarray | None = None) -> dict:
-    return open_loop.evaluate(pred, data["gt_xy"], data["gt_mask"], data["occupancy"], candidates,
-                              occupancy_stp3=data["occupancy_stp3"])
+    return open_loop.evaluate(
+        pred, data["gt_xy"], data["gt_mask"], data["occupancy"], candidates, occupancy_stp3=data["occupancy_stp3"]
+    )
 
 
 def by_command(pred: np.ndarray, data: dict) -> dict:
@@ -32,16 +35,28 @@ def by_command(pred: np.ndarray, data: dict) -> dict:
         idx = np.flatnonzero(data["command"] == c)
         if len(idx):
             sub = {k: v[idx] for k, v in data.items() if k != "command"}
-            r = open_loop.evaluate(pred[idx], sub["gt_xy"], sub["gt_mask"], sub["occupancy"],
-                                   occupancy_stp3=sub["occupancy_stp3"])
-            out[name] = {"samples": int(len(idx)), "uniad_l2_avg": r["uniad"]["l2_avg"],
-                         "uniad_collision_avg": r["uniad"]["collision_avg"], "stp3_l2_avg": r["stp3"]["l2_avg"]}
+            r = open_loop.evaluate(
+                pred[idx], sub["gt_xy"], sub["gt_mask"], sub["occupancy"], occupancy_stp3=sub["occupancy_stp3"]
+            )
+            out[name] = {
+                "samples": int(len(idx)),
+                "uniad_l2_avg": r["uniad"]["l2_avg"],
+                "uniad_collision_avg": r["uniad"]["collision_avg"],
+                "stp3_l2_avg": r["stp3"]["l2_avg"],
+            }
     return out
 
 
 def observation(frame: Frame) -> dict:
-    return {"images": frame.images, "ego_history": frame.ego_history, "history_valid": frame.history_valid,
-            "command": frame.command, "route": frame.route, "route_valid": frame.route_valid, "speed": frame.speed}
+    return {
+        "images": frame.images,
+        "ego_history": frame.ego_history,
+        "history_valid": frame.history_valid,
+        "command": frame.command,
+        "route": frame.route,
+        "route_valid": frame.route_valid,
+        "speed": frame.speed,
+    }
 
 
 def input_checks(planner, val: list[Frame], plan: np.ndarray) -> dict:
@@ -50,13 +65,18 @@ def input_checks(planner, val: list[Frame], plan: np.ndarray) -> dict:
     mirrored (y -> -y; frames with a route), and on the frames whose route bends (> 2 m lateral
     30 m ahead) the share whose plan moves toward the mirrored route at the horizon."""
     swap = {0: 2, 1: 0, 2: 0}
-    swapped = np.stack([planner.plan({**observation(fr), "command": swap[int(fr.command)]})["plan"][:, :2]
-                        for fr in val])
+    swapped = np.stack(
+        [planner.plan({**observation(fr), "command": swap[int(fr.command)]})["plan"][:, :2] for fr in val]
+    )
     out = {"command_swap_plan_change_m": float(np.linalg.norm(plan - swapped, axis=-1).mean())}
     routed = [i for i, fr in enumerate(val) if fr.route_valid]
     if routed and getattr(planner.params, "route_tokens", 0):
-        mirrored = np.stack([planner.plan({**observation(val[i]), "route": val[i].route * np.float32([1, -1])})["plan"][:, :2]
-                             for i in routed])
+        mirrored = np.stack(
+            [
+                planner.plan({**observation(val[i]), "route": val[i].route * np.float32([1, -1])})["plan"][:, :2]
+                for i in routed
+            ]
+        )
         out["route_mirror_plan_change_m"] = float(np.linalg.norm(plan[routed] - mirrored, axis=-1).mean())
         lateral = np.array([val[i].route[COMMAND_INDEX, 1] for i in routed])  # at the command's distance
         bent = np.abs(lateral) > 2.0
@@ -106,15 +126,23 @@ def run(params, dataset_dir: str, seed: int) -> dict:
         cands = np.stack([o["candidates"][..., :2] for o in outs])
         plan = np.stack([o["plan"][:, :2] for o in outs])
         predictions[f"LaPla {variant} (N=1 plan)"] = (plan, cands)
-        planner_info = {"variant": variant, "candidates": int(cands.shape[1]), "digest": artifact_digest(params.planner),
-                        "heading_vs_travel_max_rad": heading_vs_travel(np.stack([o["plan"] for o in outs]))}
+        planner_info = {
+            "variant": variant,
+            "candidates": int(cands.shape[1]),
+            "digest": artifact_digest(params.planner),
+            "heading_vs_travel_max_rad": heading_vs_travel(np.stack([o["plan"] for o in outs])),
+        }
         if params.blank_cameras:  # the camera-use check: same frames, every view black
             blanked = np.stack([planner.plan(observation(fr), blank=True)["plan"][:, :2] for fr in val])
             predictions[f"LaPla {variant} (N=1 plan, cameras blanked)"] = (blanked, None)
             planner_info["cameras_blanked_plan_change_m"] = float(np.linalg.norm(plan - blanked, axis=-1).mean())
         planner_info.update(input_checks(planner, val, plan))
     rows, commands, figures = [], {}, []
-    spread = np.linspace(0, len(val) - 1, min(params.plot_frames, len(val))).round().astype(int) if params.plot_frames else []
+    spread = (
+        np.linspace(0, len(val) - 1, min(params.plot_frames, len(val))).round().astype(int)
+        if params.plot_frames
+        else []
+    )
     for label, (pred, cands) in predictions.items():
         result = score(pred, data, cands)
         rows.append((label, result))
@@ -122,11 +150,23 @@ def run(params, dataset_dir: str, seed: int) -> dict:
             rows.append((label.replace("N=1 plan", f"N={cands.shape[1]} oracle"), result["oracle"]))
         commands[label] = by_command(pred, data)
         if "blanked" not in label:
-                figures.append((label, [val[i] for i in spread], [pred[i] for i in spread],
-                            [cands[i] if cands is not None else None for i in spread]))
-    return {"rows": rows, "by_command": commands, "figures": figures, "source": val[0].source,
-            "samples": len(val), "planner": planner_info,
-            "baselines": {"layout": layout, "ego_mlp": mlp, "train_frames": train_frames}}
+            figures.append(
+                (
+                    label,
+                    [val[i] for i in spread],
+                    [pred[i] for i in spread],
+                    [cands[i] if cands is not None else None for i in spread],
+                )
+            )
+    return {
+        "rows": rows,
+        "by_command": commands,
+        "figures": figures,
+        "source": val[0].source,
+        "samples": len(val),
+        "planner": planner_info,
+        "baselines": {"layout": layout, "ego_mlp": mlp, "train_frames": train_frames},
+    }
 
 
 def export_baselines(result: dict, params, dataset_dir: str, seed: int) -> dict:
@@ -141,9 +181,18 @@ def export_baselines(result: dict, params, dataset_dir: str, seed: int) -> dict:
     b = result["baselines"]
     manifest = Path(dataset_dir) / "manifest.json"
     digest = json.loads(manifest.read_text()).get("dataset_digest") if manifest.is_file() else None
-    info = {"dataset_digest": digest,
-            "ego_mlp": {"fit": {"train_frames": b["train_frames"], "hidden": params.ego_mlp.hidden,
-                                "steps": params.ego_mlp.steps, "lr": params.ego_mlp.lr, "seed": seed}}}
+    info = {
+        "dataset_digest": digest,
+        "ego_mlp": {
+            "fit": {
+                "train_frames": b["train_frames"],
+                "hidden": params.ego_mlp.hidden,
+                "steps": params.ego_mlp.steps,
+                "lr": params.ego_mlp.lr,
+                "seed": seed,
+            }
+        },
+    }
     return export(params.baselines_output, b["layout"], b["ego_mlp"], info)
 
 
@@ -162,10 +211,20 @@ def write_figures(figures, directory: Path) -> list[Path]:
 
 def table(result: dict) -> str:
     """The paper-layout table, then the per-command breakdown (UniAD convention, averages)."""
-    lines = ["", "Per command (UniAD L2 avg m / collision avg %, ST-P3 L2 avg m; samples):", "",
-             "| Model | " + " | ".join(COMMANDS) + " |", "|---|" + "---|" * len(COMMANDS)]
+    lines = [
+        "",
+        "Per command (UniAD L2 avg m / collision avg %, ST-P3 L2 avg m; samples):",
+        "",
+        "| Model | " + " | ".join(COMMANDS) + " |",
+        "|---|" + "---|" * len(COMMANDS),
+    ]
     for label, per in result["by_command"].items():
-        cells = [f"{per[c]['uniad_l2_avg']:.2f} / {per[c]['uniad_collision_avg']:.2f}, {per[c]['stp3_l2_avg']:.2f}; "
-                 f"{per[c]['samples']}" if c in per else "-" for c in COMMANDS]
+        cells = [
+            f"{per[c]['uniad_l2_avg']:.2f} / {per[c]['uniad_collision_avg']:.2f}, {per[c]['stp3_l2_avg']:.2f}; "
+            f"{per[c]['samples']}"
+            if c in per
+            else "-"
+            for c in COMMANDS
+        ]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return tables.markdown(result["rows"], result["source"]) + "\n".join(lines) + "\n"

@@ -41,9 +41,11 @@ def windows_from_trajectory(poses: np.ndarray, history_steps: int, future_steps:
     length = history_steps + future_steps + 1
     poses = np.asarray(poses, np.float64)
     starts = range(0, len(poses) - length + 1, stride)
-    return np.stack(
-        [to_ego_frame(poses[s : s + length], poses[s + history_steps]) for s in starts]
-    ).astype(np.float32) if len(poses) >= length else np.zeros((0, length, 3), np.float32)
+    return (
+        np.stack([to_ego_frame(poses[s : s + length], poses[s + history_steps]) for s in starts]).astype(np.float32)
+        if len(poses) >= length
+        else np.zeros((0, length, 3), np.float32)
+    )
 
 
 def ade_fde(predicted: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

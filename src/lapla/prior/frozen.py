@@ -64,8 +64,10 @@ def _build(directory: Path) -> ResidualVQVAE:
     except (OSError, RuntimeError, ValueError) as e:  # unreadable file, or tensor shapes that do not fit
         raise PriorArtifactError(f"{directory / WEIGHTS}: weights do not fit the config ({str(e)[:300]})") from None
     if missing or unexpected:
-        raise PriorArtifactError(f"{directory / WEIGHTS}: weights do not fit the config "
-                                 f"(missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]})")
+        raise PriorArtifactError(
+            f"{directory / WEIGHTS}: weights do not fit the config "
+            f"(missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]})"
+        )
     return model
 
 
@@ -84,7 +86,9 @@ def export_frozen(source: str | Path, target: str | Path) -> dict:
     model = _build(source)  # refuse to freeze something that does not load
     untrained = [i for i, layer in enumerate(model.quantizer.layers) if not bool(layer._codebook.initted)]
     if untrained:
-        raise PriorArtifactError(f"{source}: codebooks of layers {untrained} were never initialised (an untrained prior)")
+        raise PriorArtifactError(
+            f"{source}: codebooks of layers {untrained} were never initialised (an untrained prior)"
+        )
     with atomic_directory(target) as tmp:
         for name in (WEIGHTS, CONFIG):
             (tmp / name).write_bytes((source / name).read_bytes())
@@ -109,8 +113,9 @@ def resolve(path_or_uri: str | Path) -> Path:
         try:
             return Path(mlflow.artifacts.download_artifacts(artifact_uri=text))
         except (MlflowException, OSError) as e:
-            raise PriorArtifactError(f"{text}: cannot be resolved in the tracking store "
-                                     f"{mlflow.get_tracking_uri()} ({str(e)[:200]})") from None
+            raise PriorArtifactError(
+                f"{text}: cannot be resolved in the tracking store {mlflow.get_tracking_uri()} ({str(e)[:200]})"
+            ) from None
     path = Path(text)
     if not path.is_dir():
         raise PriorArtifactError(f"{text}: not a directory and not an MLflow models:/ or runs:/ URI")
@@ -134,8 +139,10 @@ def load_frozen(path_or_uri: str | Path) -> ResidualVQVAE:
             raise PriorArtifactError(f"{directory}: missing {name}")
         actual = file_sha256(directory / name)
         if actual != expected:
-            raise PriorArtifactError(f"{directory / name}: sha256 {actual[:16]}... does not match the manifest's "
-                                     f"{expected[:16]}...; the artifact was modified or is incomplete")
+            raise PriorArtifactError(
+                f"{directory / name}: sha256 {actual[:16]}... does not match the manifest's "
+                f"{expected[:16]}...; the artifact was modified or is incomplete"
+            )
     model = _build(directory)
     model.eval()
     for p in model.parameters():

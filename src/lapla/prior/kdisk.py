@@ -111,8 +111,13 @@ def decode(tokens: np.ndarray, codebook: np.ndarray, start: np.ndarray) -> np.nd
     for t in range(motions.shape[-2]):
         c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
         m = motions[..., t, :]
-        pose = np.stack([pose[..., 0] + c * m[..., 0] - s * m[..., 1],
-                         pose[..., 1] + s * m[..., 0] + c * m[..., 1],
-                         wrap_angle(pose[..., 2] + m[..., 2])], axis=-1)
+        pose = np.stack(
+            [
+                pose[..., 0] + c * m[..., 0] - s * m[..., 1],
+                pose[..., 1] + s * m[..., 0] + c * m[..., 1],
+                wrap_angle(pose[..., 2] + m[..., 2]),
+            ],
+            axis=-1,
+        )
         out.append(pose)
     return np.stack(out, axis=-2)

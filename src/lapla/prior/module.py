@@ -52,8 +52,9 @@ def evaluate(model: ResidualVQVAE, windows: torch.Tensor, batch_size: int = 4096
 class PriorModule(L.LightningModule):
     def __init__(self, config: PriorConfig, lr: float, weight_decay: float, max_steps: int):
         super().__init__()
-        self.save_hyperparameters({"prior": config.to_dict(), "lr": lr, "weight_decay": weight_decay,
-                                   "max_steps": max_steps})
+        self.save_hyperparameters(
+            {"prior": config.to_dict(), "lr": lr, "weight_decay": weight_decay, "max_steps": max_steps}
+        )
         self.model = ResidualVQVAE(config)
         self.lr, self.weight_decay, self.max_steps = lr, weight_decay, max_steps
         self.revivals = 0
@@ -62,16 +63,28 @@ class PriorModule(L.LightningModule):
     def training_step(self, windows: torch.Tensor, batch_idx: int) -> torch.Tensor:
         loss, info = self.model.loss(features_from_poses(windows))
         self.revivals = self.model.revived_codes
-        self.log_dict({"train/loss": loss.detach(), "train/recon_loss": info["recon_loss"],
-                       "train/commit_loss": info["commit_loss"],
-                       "train/dead_code_revivals": float(self.revivals)}, on_step=True, prog_bar=False)
+        self.log_dict(
+            {
+                "train/loss": loss.detach(),
+                "train/recon_loss": info["recon_loss"],
+                "train/commit_loss": info["commit_loss"],
+                "train/dead_code_revivals": float(self.revivals),
+            },
+            on_step=True,
+            prog_bar=False,
+        )
         return loss
 
     def validation_step(self, windows: torch.Tensor, batch_idx: int) -> None:
         metrics = evaluate(self.model, windows)
         self.log_dict({f"val/{k}": v for k, v in metrics.items()}, batch_size=len(windows))
-        self.history.append({"step": int(self.global_step), **{f"val/{k}": v for k, v in metrics.items()},
-                             "train/dead_code_revivals": self.revivals})
+        self.history.append(
+            {
+                "step": int(self.global_step),
+                **{f"val/{k}": v for k, v in metrics.items()},
+                "train/dead_code_revivals": self.revivals,
+            }
+        )
 
     def configure_optimizers(self):
         opt = torch.optim.AdamW(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay)

@@ -12,10 +12,17 @@ ORDER = ("kdisk", "vq", "resvq", "resvq_hist")
 
 # The paper's numbers on nuScenes (ADE m, FDE m, usage %), keyed by method and size index.
 PAPER = {
-    ("kdisk", 0): (0.2398, 0.4622, 100.00), ("kdisk", 1): (0.1705, 0.3242, 99.48), ("kdisk", 2): (0.1068, 0.1962, 96.35),
-    ("vq", 0): (0.3154, 0.4438, 100.00), ("vq", 1): (0.1292, 0.3465, 100.00), ("vq", 2): (0.1227, 0.2413, 100.00),
-    ("resvq", 0): (0.0184, 0.0299, 100.00), ("resvq", 1): (0.0127, 0.0208, 100.00), ("resvq", 2): (0.0097, 0.0162, 100.00),
-    ("resvq_hist", 0): (0.0084, 0.0108, 100.00), ("resvq_hist", 1): (0.0071, 0.0086, 100.00),
+    ("kdisk", 0): (0.2398, 0.4622, 100.00),
+    ("kdisk", 1): (0.1705, 0.3242, 99.48),
+    ("kdisk", 2): (0.1068, 0.1962, 96.35),
+    ("vq", 0): (0.3154, 0.4438, 100.00),
+    ("vq", 1): (0.1292, 0.3465, 100.00),
+    ("vq", 2): (0.1227, 0.2413, 100.00),
+    ("resvq", 0): (0.0184, 0.0299, 100.00),
+    ("resvq", 1): (0.0127, 0.0208, 100.00),
+    ("resvq", 2): (0.0097, 0.0162, 100.00),
+    ("resvq_hist", 0): (0.0084, 0.0108, 100.00),
+    ("resvq_hist", 1): (0.0071, 0.0086, 100.00),
     ("resvq_hist", 2): (0.0038, 0.0046, 100.00),
 }
 
@@ -29,10 +36,19 @@ def table_rows(results: list[dict]) -> list[dict]:
     for r in sorted(results, key=lambda r: (ORDER.index(r["method"]), r["size_index"])):
         paper = PAPER[(r["method"], r["size_index"])]
         m = r["metrics"]
-        rows.append({"method": LABELS[r["method"]], "key": f"{r['method']}-{r['size_index']}",
-                     "codebook_size": size_label(r["codebook_sizes"]),
-                     "ade": m["ade"], "fde": m["fde"], "usage": m["usage"],
-                     "paper_ade": paper[0], "paper_fde": paper[1], "paper_usage": paper[2]})
+        rows.append(
+            {
+                "method": LABELS[r["method"]],
+                "key": f"{r['method']}-{r['size_index']}",
+                "codebook_size": size_label(r["codebook_sizes"]),
+                "ade": m["ade"],
+                "fde": m["fde"],
+                "usage": m["usage"],
+                "paper_ade": paper[0],
+                "paper_fde": paper[1],
+                "paper_usage": paper[2],
+            }
+        )
     return rows
 
 
@@ -42,12 +58,15 @@ def markdown(rows: list[dict], note: str) -> str:
         "",
         note,
         "",
-        "| Method | Codebook size | ADE (m) ↓ | paper, nuScenes | FDE (m) ↓ | paper, nuScenes | Usage (%) ↑ | paper, nuScenes |",
+        "| Method | Codebook size | ADE (m) ↓ | paper, nuScenes | FDE (m) ↓ | paper, nuScenes "
+        "| Usage (%) ↑ | paper, nuScenes |",
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
-        lines.append(f"| {r['method']} | {r['codebook_size']} | {r['ade']:.4f} | {r['paper_ade']:.4f} | {r['fde']:.4f} | "
-                     f"{r['paper_fde']:.4f} | {r['usage']:.2f} | {r['paper_usage']:.2f} |")
+        lines.append(
+            f"| {r['method']} | {r['codebook_size']} | {r['ade']:.4f} | {r['paper_ade']:.4f} | {r['fde']:.4f} | "
+            f"{r['paper_fde']:.4f} | {r['usage']:.2f} | {r['paper_usage']:.2f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -78,7 +97,9 @@ def spiral_figure(results: list[dict], path: str) -> None:
         ax.plot(*zip(*truth), "k-", lw=2.5, label="ground truth")
         for r in entries:
             recon = r["spiral"]["reconstruction"]
-            ax.plot(*zip(*recon), "--", lw=1.4, label=f"{size_label(r['codebook_sizes'])}: ADE {r['metrics']['ade']:.3f} m")
+            ax.plot(
+                *zip(*recon), "--", lw=1.4, label=f"{size_label(r['codebook_sizes'])}: ADE {r['metrics']['ade']:.3f} m"
+            )
         ax.set_title(LABELS[method])
         ax.set_aspect("equal")
         ax.legend(fontsize=7, loc="best")

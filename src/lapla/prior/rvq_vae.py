@@ -62,8 +62,9 @@ class MLP(nn.Module):
     def __init__(self, d_in: int, d_hidden: int, d_out: int):
         super().__init__()
         self.shortcut = nn.Linear(d_in, d_out)
-        self.body = nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_hidden), nn.GELU(),
-                                  nn.Linear(d_hidden, d_out))
+        self.body = nn.Sequential(
+            nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out)
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.shortcut(x) + self.body(x)
@@ -138,8 +139,12 @@ class ResidualVQVAE(nn.Module):
         """L_prior on a batch of features (B, L, 3); MSE in normalised units."""
         x_hat, indices, commit = self.reconstruct(x)
         recon = torch.mean(((x - x_hat) / self.feature_scale) ** 2)
-        return recon + commit, {"recon_loss": recon.detach(), "commit_loss": commit.detach(),
-                                "x_hat": x_hat.detach(), "indices": indices.detach()}
+        return recon + commit, {
+            "recon_loss": recon.detach(),
+            "commit_loss": commit.detach(),
+            "x_hat": x_hat.detach(),
+            "indices": indices.detach(),
+        }
 
     def dead_codes(self) -> list[int]:
         """Per layer, how many codes are below the revival threshold now (they are replaced by

@@ -24,8 +24,9 @@ class Corpus:
     val: torch.Tensor
 
 
-def load_corpus(corpus_dir: str, history_steps: int, future_steps: int, dt: float, val_windows: int,
-                seed: int) -> Corpus:
+def load_corpus(
+    corpus_dir: str, history_steps: int, future_steps: int, dt: float, val_windows: int, seed: int
+) -> Corpus:
     """Train windows, and a fixed random subset of ``val_windows`` held-out windows."""
     train = load_windows(corpus_dir, history_steps, future_steps, dt, "train")
     val = load_windows(corpus_dir, history_steps, future_steps, dt, "val")
@@ -37,16 +38,26 @@ def load_corpus(corpus_dir: str, history_steps: int, future_steps: int, dt: floa
 
 def prior_config(params, history_steps: int, future_steps: int, dt: float, **overrides) -> PriorConfig:
     """PriorConfig from the `prior` params section (and overrides for the comparison's variants)."""
-    fields = dict(codebook_sizes=tuple(params.codebook_sizes), history_window=params.history_window,
-                  hidden_dim=params.hidden_dim, latent_dim=params.latent_dim,
-                  commitment_weight=params.commitment_weight, ema_decay=params.ema_decay,
-                  kmeans_init=params.kmeans_init, dead_code_threshold=params.dead_code_threshold,
-                  history_steps=history_steps, future_steps=future_steps, dt=dt)
+    fields = dict(
+        codebook_sizes=tuple(params.codebook_sizes),
+        history_window=params.history_window,
+        hidden_dim=params.hidden_dim,
+        latent_dim=params.latent_dim,
+        commitment_weight=params.commitment_weight,
+        ema_decay=params.ema_decay,
+        kmeans_init=params.kmeans_init,
+        dead_code_threshold=params.dead_code_threshold,
+        history_steps=history_steps,
+        future_steps=future_steps,
+        dt=dt,
+    )
     fields.update(overrides)
     return PriorConfig(**fields)
 
 
-def fit_prior(config: PriorConfig, corpus: Corpus, train, seed: int, logger=None, callbacks=()) -> tuple[PriorModule, dict]:
+def fit_prior(
+    config: PriorConfig, corpus: Corpus, train, seed: int, logger=None, callbacks=()
+) -> tuple[PriorModule, dict]:
     """Train with Lightning for ``train.steps`` steps; returns the module and final val metrics."""
     L.seed_everything(seed, workers=True, verbose=False)
     if train.threads:
@@ -54,15 +65,32 @@ def fit_prior(config: PriorConfig, corpus: Corpus, train, seed: int, logger=None
     config = dataclasses.replace(config, feature_scale=feature_scale(corpus.train))
     module = PriorModule(config, lr=train.lr, weight_decay=train.weight_decay, max_steps=train.steps)
     g = torch.Generator().manual_seed(seed)
-    loader = DataLoader(TensorDataset(corpus.train), batch_size=train.batch_size, shuffle=True, generator=g,
-                        drop_last=True, collate_fn=lambda rows: torch.stack([r[0] for r in rows]))
-    val_loader = DataLoader(TensorDataset(corpus.val), batch_size=len(corpus.val),
-                            collate_fn=lambda rows: torch.stack([r[0] for r in rows]))
-    trainer = L.Trainer(max_steps=train.steps, accelerator="cpu", devices=1, logger=logger or False,
-                        enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=True,
-                        val_check_interval=min(train.val_every, len(loader)), check_val_every_n_epoch=None,
-                        num_sanity_val_steps=0, log_every_n_steps=50, callbacks=list(callbacks),
-                        deterministic=True)
+    loader = DataLoader(
+        TensorDataset(corpus.train),
+        batch_size=train.batch_size,
+        shuffle=True,
+        generator=g,
+        drop_last=True,
+        collate_fn=lambda rows: torch.stack([r[0] for r in rows]),
+    )
+    val_loader = DataLoader(
+        TensorDataset(corpus.val), batch_size=len(corpus.val), collate_fn=lambda rows: torch.stack([r[0] for r in rows])
+    )
+    trainer = L.Trainer(
+        max_steps=train.steps,
+        accelerator="cpu",
+        devices=1,
+        logger=logger or False,
+        enable_checkpointing=False,
+        enable_model_summary=False,
+        enable_progress_bar=True,
+        val_check_interval=min(train.val_every, len(loader)),
+        check_val_every_n_epoch=None,
+        num_sanity_val_steps=0,
+        log_every_n_steps=50,
+        callbacks=list(callbacks),
+        deterministic=True,
+    )
     start = time.perf_counter()
     trainer.fit(module, loader, val_loader)
     seconds = time.perf_counter() - start
@@ -73,7 +101,9 @@ def fit_prior(config: PriorConfig, corpus: Corpus, train, seed: int, logger=None
     return module, final
 
 
-def fit_kdisk_baseline(size: int, corpus: Corpus, history_steps: int, seed: int, max_samples: int) -> tuple[np.ndarray, dict]:
+def fit_kdisk_baseline(
+    size: int, corpus: Corpus, history_steps: int, seed: int, max_samples: int
+) -> tuple[np.ndarray, dict]:
     """Fit a K-Disk codebook on train windows' motions and score it like a prior."""
     start = time.perf_counter()
     train = corpus.train.numpy().astype(np.float64)
@@ -91,9 +121,12 @@ def score_kdisk(codebook: np.ndarray, windows: torch.Tensor, history_steps: int)
     error = np.linalg.norm(recon[..., :2] - future[:, 1:, :2], axis=-1)
     counts = np.bincount(tokens.ravel(), minlength=len(codebook))
     p = counts / counts.sum()
-    return {"ade": float(error.mean()), "fde": float(error[:, -1].mean()),
-            "usage_l0": float((counts > 0).mean() * 100),
-            "perplexity_l0": float(np.exp(-(p[p > 0] * np.log(p[p > 0])).sum()))}
+    return {
+        "ade": float(error.mean()),
+        "fde": float(error[:, -1].mean()),
+        "usage_l0": float((counts > 0).mean() * 100),
+        "perplexity_l0": float(np.exp(-(p[p > 0] * np.log(p[p > 0])).sum())),
+    }
 
 
 def reconstruct_poses(model: ResidualVQVAE, poses: torch.Tensor) -> torch.Tensor:

@@ -65,8 +65,9 @@ def parse_camera_map(text: str | None, roles=None) -> dict[str, str]:
     return out
 
 
-def resolve_camera_map(roles, offered, camera_map: dict[str, str] | None = None,
-                       allow_missing: bool = False) -> dict[str, str | None]:
+def resolve_camera_map(
+    roles, offered, camera_map: dict[str, str] | None = None, allow_missing: bool = False
+) -> dict[str, str | None]:
     """{role: session camera id, or None for a black view} (see the module docstring)."""
     offered = list(offered)
     camera_map = camera_map or {}
@@ -75,16 +76,19 @@ def resolve_camera_map(roles, offered, camera_map: dict[str, str] | None = None,
         if role in camera_map:
             cam = camera_map[role]
             if cam not in offered and not allow_missing:
-                raise CameraMapError(f"the camera map feeds {role} from {cam!r}, which the session does not "
-                                     f"offer (it offers {offered})")
+                raise CameraMapError(
+                    f"the camera map feeds {role} from {cam!r}, which the session does not offer (it offers {offered})"
+                )
             out[role] = cam if cam in offered else None
             continue
         tried = (role, *ALPASIM_CAMERAS.get(role, ()))
         cam = next((c for c in tried if c in offered), None)
         if cam is None and not allow_missing:
-            raise CameraMapError(f"no session camera for the planner's {role} (tried {list(tried)}; the session "
-                                 f"offers {offered}): map one with `lapla serve --camera-map {role}=ID`, or "
-                                 "start the server with --allow-missing-cameras for a black view")
+            raise CameraMapError(
+                f"no session camera for the planner's {role} (tried {list(tried)}; the session "
+                f"offers {offered}): map one with `lapla serve --camera-map {role}=ID`, or "
+                "start the server with --allow-missing-cameras for a black view"
+            )
         out[role] = cam
     return out
 
@@ -124,8 +128,12 @@ class Projection:
         """Pixel bounds (u0, u1, v0, v1) of the view whose half-angles are ``extents`` (left,
         right, up, down)."""
         left, right, up, down = extents
-        return (self.cx + self.radius(-left, self.fx), self.cx + self.radius(right, self.fx),
-                self.cy + self.radius(-up, self.fy), self.cy + self.radius(down, self.fy))
+        return (
+            self.cx + self.radius(-left, self.fx),
+            self.cx + self.radius(right, self.fx),
+            self.cy + self.radius(-up, self.fy),
+            self.cy + self.radius(down, self.fy),
+        )
 
 
 def camera_projection(cam) -> Projection:
@@ -135,8 +143,18 @@ def camera_projection(cam) -> Projection:
         kind = "none"
     if kind in ("pinhole", "fisheye") and not (cam.fx > 0 and cam.fy > 0):
         kind = "none"
-    return Projection(kind, int(cam.width), int(cam.height), cam.fx, cam.fy, cam.cx, cam.cy,
-                      tuple(cam.angle_to_pixels), tuple(cam.pixels_to_angle), tuple(cam.radial))
+    return Projection(
+        kind,
+        int(cam.width),
+        int(cam.height),
+        cam.fx,
+        cam.fy,
+        cam.cx,
+        cam.cy,
+        tuple(cam.angle_to_pixels),
+        tuple(cam.pixels_to_angle),
+        tuple(cam.radial),
+    )
 
 
 def optical_axis_yaw_deg(rig_to_camera) -> float:
@@ -161,10 +179,17 @@ class ViewAdapter:
         self.size = (int(target.width), int(target.height))
         tp, sp = camera_projection(target), camera_projection(source)
         same = (int(source.width), int(source.height)) == self.size and (
-            "none" in (tp.kind, sp.kind) or np.allclose([source.fx, source.fy, source.cx, source.cy],
-                                                        [target.fx, target.fy, target.cx, target.cy], atol=1e-3))
-        info = {"camera": source.logical_id, "from": [int(source.width), int(source.height)], "to": list(self.size),
-                "projection": sp.kind}
+            "none" in (tp.kind, sp.kind)
+            or np.allclose(
+                [source.fx, source.fy, source.cx, source.cy], [target.fx, target.fy, target.cx, target.cy], atol=1e-3
+            )
+        )
+        info = {
+            "camera": source.logical_id,
+            "from": [int(source.width), int(source.height)],
+            "to": list(self.size),
+            "projection": sp.kind,
+        }
         self.window = None
         if same:
             info["resample"] = "none"
@@ -172,15 +197,24 @@ class ViewAdapter:
             info["resample"] = "resize"
             info["note"] = "no intrinsics to match the field of view: resized only"
         else:
-            extents = (math.atan(target.cx / target.fx), math.atan((target.width - target.cx) / target.fx),
-                       math.atan(target.cy / target.fy), math.atan((target.height - target.cy) / target.fy))
+            extents = (
+                math.atan(target.cx / target.fx),
+                math.atan((target.width - target.cx) / target.fx),
+                math.atan(target.cy / target.fy),
+                math.atan((target.height - target.cy) / target.fy),
+            )
             u0, u1, v0, v1 = sp.window(extents)
             if not (u1 > u0 and v1 > v0):
-                raise CameraMapError(f"{role}: camera {source.logical_id!r} cannot cover the planner's view "
-                                     f"(window {u0:.0f}..{u1:.0f} x {v0:.0f}..{v1:.0f} px)")
+                raise CameraMapError(
+                    f"{role}: camera {source.logical_id!r} cannot cover the planner's view "
+                    f"(window {u0:.0f}..{u1:.0f} x {v0:.0f}..{v1:.0f} px)"
+                )
             self.window = (u0, u1, v0, v1)
-            inside = (max(0.0, min(u1, source.width) - max(u0, 0.0)) * max(0.0, min(v1, source.height) - max(v0, 0.0))
-                      / ((u1 - u0) * (v1 - v0)))
+            inside = (
+                max(0.0, min(u1, source.width) - max(u0, 0.0))
+                * max(0.0, min(v1, source.height) - max(v0, 0.0))
+                / ((u1 - u0) * (v1 - v0))
+            )
             info["resample"] = "crop+resize" if inside > 0.999 else "crop+pad+resize"
             info["window_px"] = [round(u0, 1), round(u1, 1), round(v0, 1), round(v1, 1)]
             info["covered"] = round(inside, 4)
@@ -195,8 +229,10 @@ class ViewAdapter:
 
         h, w = rgb.shape[:2]
         if (w, h) != (int(self.source.width), int(self.source.height)) and self.source.width and self.source.height:
-            raise ValueError(f"{self.source.logical_id}: a {w}x{h} frame from a camera declared "
-                             f"{self.source.width}x{self.source.height}")
+            raise ValueError(
+                f"{self.source.logical_id}: a {w}x{h} frame from a camera declared "
+                f"{self.source.width}x{self.source.height}"
+            )
         if self.info["resample"] == "none":
             return rgb
         if self.window is None:

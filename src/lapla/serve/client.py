@@ -35,8 +35,13 @@ import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from lapla.serve.proto import common_pb2, egodriver_pb2, egodriver_pb2_grpc
-from lapla.serve.server import (DEFAULT_MAX_MESSAGE_BYTES, SERVICE_NAME, camera_to_proto, trajectory_to_proto,
-                                yaw_from_quat)
+from lapla.serve.server import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    SERVICE_NAME,
+    camera_to_proto,
+    trajectory_to_proto,
+    yaw_from_quat,
+)
 from lapla.serve.session import CameraInfo, cameras_from_layout, quat_from_yaw
 
 __all__ = ["CameraInfo", "DriveResult", "DriverClient", "ServerProcess", "cameras_from_layout"]
@@ -57,8 +62,15 @@ class DriveResult:
 
 
 def _rows(traj) -> tuple[np.ndarray, float]:
-    rows = [(p.timestamp_us, p.pose.vec.x, p.pose.vec.y,
-             yaw_from_quat(p.pose.quat.w, p.pose.quat.x, p.pose.quat.y, p.pose.quat.z)) for p in traj.poses]
+    rows = [
+        (
+            p.timestamp_us,
+            p.pose.vec.x,
+            p.pose.vec.y,
+            yaw_from_quat(p.pose.quat.w, p.pose.quat.x, p.pose.quat.y, p.pose.quat.z),
+        )
+        for p in traj.poses
+    ]
     z = traj.poses[0].pose.vec.z if traj.poses else 0.0
     return np.asarray(rows, np.float64).reshape(-1, 4), float(z)
 
@@ -75,16 +87,21 @@ class DriverClient:
     def __init__(self, target, timeout_s: float = 10.0, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
         self.target = target.target if isinstance(target, ServerProcess) else str(target)
         self.timeout_s = timeout_s
-        self.channel = grpc.insecure_channel(self.target, options=[
-            ("grpc.max_send_message_length", int(max_message_bytes)),
-            ("grpc.max_receive_message_length", int(max_message_bytes))])
+        self.channel = grpc.insecure_channel(
+            self.target,
+            options=[
+                ("grpc.max_send_message_length", int(max_message_bytes)),
+                ("grpc.max_receive_message_length", int(max_message_bytes)),
+            ],
+        )
         self.stub = egodriver_pb2_grpc.EgodriverServiceStub(self.channel)
         self.health_stub = health_pb2_grpc.HealthStub(self.channel)
 
     # ------------------------------------------------------------ sessions
 
-    def start_session(self, session_uuid: str, random_seed: int = 0, scene_id: str | None = None,
-                      cameras: list[CameraInfo] = ()) -> None:
+    def start_session(
+        self, session_uuid: str, random_seed: int = 0, scene_id: str | None = None, cameras: list[CameraInfo] = ()
+    ) -> None:
         req = egodriver_pb2.DriveSessionRequest(session_uuid=session_uuid, random_seed=int(random_seed))
         if scene_id is not None:
             req.debug_info.scene_id = scene_id
@@ -92,8 +109,9 @@ class DriverClient:
         self.stub.start_session(req, timeout=self.timeout_s)
 
     def close_session(self, session_uuid: str) -> None:
-        self.stub.close_session(egodriver_pb2.DriveSessionCloseRequest(session_uuid=session_uuid),
-                                timeout=self.timeout_s)
+        self.stub.close_session(
+            egodriver_pb2.DriveSessionCloseRequest(session_uuid=session_uuid), timeout=self.timeout_s
+        )
 
     # ------------------------------------------------------------ observations
 
@@ -103,9 +121,15 @@ class DriverClient:
             from lapla.data.images import encode_png
 
             image = encode_png(np.asarray(image))
-        req = egodriver_pb2.RolloutCameraImage(session_uuid=session_uuid, camera_image=egodriver_pb2.RolloutCameraImage.CameraImage(
-            frame_start_us=int(frame_start_us), frame_end_us=int(frame_end_us), image_bytes=bytes(image),
-            logical_id=logical_id))
+        req = egodriver_pb2.RolloutCameraImage(
+            session_uuid=session_uuid,
+            camera_image=egodriver_pb2.RolloutCameraImage.CameraImage(
+                frame_start_us=int(frame_start_us),
+                frame_end_us=int(frame_end_us),
+                image_bytes=bytes(image),
+                logical_id=logical_id,
+            ),
+        )
         self.stub.submit_image_observation(req, timeout=self.timeout_s)
 
     def submit_images(self, session_uuid: str, images: dict, frame_start_us: int, frame_end_us: int) -> None:
@@ -113,20 +137,37 @@ class DriverClient:
         for logical_id, image in images.items():
             self.submit_image(session_uuid, logical_id, image, frame_start_us, frame_end_us)
 
-    def submit_egomotion(self, session_uuid: str, poses, linear_velocity=None, linear_acceleration=None,
-                         angular_velocity=None, angular_acceleration=None) -> None:
+    def submit_egomotion(
+        self,
+        session_uuid: str,
+        poses,
+        linear_velocity=None,
+        linear_acceleration=None,
+        angular_velocity=None,
+        angular_acceleration=None,
+    ) -> None:
         """Poses ``[(t_us, x, y, z, yaw), ...]`` (local frame, time-ordered). Each dynamic quantity
         (rig frame) is a 3-vector, given to every pose, or an (N, 3) array, one row per pose."""
         rows = [tuple(p) for p in poses]
         traj = common_pb2.Trajectory()
         for t, x, y, z, yaw in rows:
             w, qx, qy, qz = quat_from_yaw(float(yaw))
-            traj.poses.add(timestamp_us=int(t), pose=common_pb2.Pose(
-                vec=common_pb2.Vec3(x=float(x), y=float(y), z=float(z)), quat=common_pb2.Quat(w=w, x=qx, y=qy, z=qz)))
+            traj.poses.add(
+                timestamp_us=int(t),
+                pose=common_pb2.Pose(
+                    vec=common_pb2.Vec3(x=float(x), y=float(y), z=float(z)), quat=common_pb2.Quat(w=w, x=qx, y=qy, z=qz)
+                ),
+            )
         req = egodriver_pb2.RolloutEgoTrajectory(session_uuid=session_uuid, trajectory=traj)
-        given = {"linear_velocity": linear_velocity, "linear_acceleration": linear_acceleration,
-                 "angular_velocity": angular_velocity, "angular_acceleration": angular_acceleration}
-        given = {k: np.broadcast_to(np.asarray(v, np.float64), (len(rows), 3)) for k, v in given.items() if v is not None}
+        given = {
+            "linear_velocity": linear_velocity,
+            "linear_acceleration": linear_acceleration,
+            "angular_velocity": angular_velocity,
+            "angular_acceleration": angular_acceleration,
+        }
+        given = {
+            k: np.broadcast_to(np.asarray(v, np.float64), (len(rows), 3)) for k, v in given.items() if v is not None
+        }
         if given:
             for i in range(len(rows)):
                 req.dynamic_states.add(**{k: _vec3(v[i]) for k, v in given.items()})
@@ -139,34 +180,55 @@ class DriverClient:
         if wp.shape[1] == 2:
             wp = np.c_[wp, np.zeros(len(wp))]
         route = egodriver_pb2.Route(timestamp_us=int(timestamp_us), waypoints=[_vec3(w) for w in wp])
-        self.stub.submit_route(egodriver_pb2.RouteRequest(session_uuid=session_uuid, route=route), timeout=self.timeout_s)
+        self.stub.submit_route(
+            egodriver_pb2.RouteRequest(session_uuid=session_uuid, route=route), timeout=self.timeout_s
+        )
 
     def submit_ground_truth(self, session_uuid: str, trajectory_rig, timestamp_us: int) -> None:
         """The recording's trajectory (K, 4) [t_us, x, y, yaw] in the rig frame at ``timestamp_us``."""
         gt = egodriver_pb2.GroundTruth(timestamp_us=int(timestamp_us), trajectory=trajectory_to_proto(trajectory_rig))
-        self.stub.submit_recording_ground_truth(egodriver_pb2.GroundTruthRequest(session_uuid=session_uuid, ground_truth=gt),
-                                                timeout=self.timeout_s)
+        self.stub.submit_recording_ground_truth(
+            egodriver_pb2.GroundTruthRequest(session_uuid=session_uuid, ground_truth=gt), timeout=self.timeout_s
+        )
 
     # ------------------------------------------------------------ driving
 
-    def drive(self, session_uuid: str, time_now_us: int, time_query_us: int | None = None,
-              renderer_data: bytes = b"") -> DriveResult:
-        req = egodriver_pb2.DriveRequest(session_uuid=session_uuid, time_now_us=int(time_now_us),
-                                         time_query_us=int(time_now_us if time_query_us is None else time_query_us),
-                                         renderer_data=renderer_data)
+    def drive(
+        self, session_uuid: str, time_now_us: int, time_query_us: int | None = None, renderer_data: bytes = b""
+    ) -> DriveResult:
+        req = egodriver_pb2.DriveRequest(
+            session_uuid=session_uuid,
+            time_now_us=int(time_now_us),
+            time_query_us=int(time_now_us if time_query_us is None else time_query_us),
+            renderer_data=renderer_data,
+        )
         start = time.perf_counter()
         resp = self.stub.drive(req, timeout=self.timeout_s)
         latency = time.perf_counter() - start
         poses, z = _rows(resp.trajectory)
         cands = [_rows(t)[0] for t in resp.debug_info.sampled_trajectories]
         debug = json.loads(resp.debug_info.unstructured_debug_info or b"{}")
-        return DriveResult(poses, cands, debug.get("command", ""), latency, bool(debug.get("ready", len(poses) > 0)),
-                           debug.get("reason", ""), float(debug.get("plan_s", 0.0)), z, resp.terminate_session, debug)
+        return DriveResult(
+            poses,
+            cands,
+            debug.get("command", ""),
+            latency,
+            bool(debug.get("ready", len(poses) > 0)),
+            debug.get("reason", ""),
+            float(debug.get("plan_s", 0.0)),
+            z,
+            resp.terminate_session,
+            debug,
+        )
 
     def get_version(self) -> dict:
         v = self.stub.get_version(common_pb2.Empty(), timeout=self.timeout_s)
         api = v.grpc_api_version
-        return {"version_id": v.version_id, "git_hash": v.git_hash, "grpc_api_version": (api.major, api.minor, api.patch)}
+        return {
+            "version_id": v.version_id,
+            "git_hash": v.git_hash,
+            "grpc_api_version": (api.major, api.minor, api.patch),
+        }
 
     def health(self, service: str = "") -> str:
         """The health status name of ``service`` ("" = the server): SERVING, NOT_SERVING, ..."""
@@ -192,8 +254,16 @@ class ServerProcess:
     and, if it has not exited after ``stop_timeout_s``, SIGKILL. ``env`` is the child's whole
     environment (default: this process's); ``extra_args`` are appended to the command line."""
 
-    def __init__(self, planner, host: str = "127.0.0.1", port: int = 0, env: dict | None = None,
-                 extra_args=(), startup_timeout_s: float = 180.0, stop_timeout_s: float = 30.0):
+    def __init__(
+        self,
+        planner,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        env: dict | None = None,
+        extra_args=(),
+        startup_timeout_s: float = 180.0,
+        stop_timeout_s: float = 30.0,
+    ):
         self.planner, self.host, self.requested_port = str(planner), host, int(port)
         self.env, self.extra_args = env, [str(a) for a in extra_args]
         self.startup_timeout_s, self.stop_timeout_s = startup_timeout_s, stop_timeout_s
@@ -211,8 +281,19 @@ class ServerProcess:
         return self.proc.pid if self.proc else None
 
     def command(self) -> list[str]:
-        return [sys.executable, "-m", "lapla.cli", "serve", "--planner", self.planner, "--host", self.host,
-                "--port", str(self.requested_port), *self.extra_args]
+        return [
+            sys.executable,
+            "-m",
+            "lapla.cli",
+            "serve",
+            "--planner",
+            self.planner,
+            "--host",
+            self.host,
+            "--port",
+            str(self.requested_port),
+            *self.extra_args,
+        ]
 
     def stderr_tail(self, chars: int = 4000) -> str:
         """The end of the server's stderr (kept after the process is gone)."""
@@ -236,8 +317,13 @@ class ServerProcess:
 
     def start(self) -> ServerProcess:
         self._stderr = tempfile.NamedTemporaryFile("w+", prefix="lapla-serve-", suffix=".stderr", delete=False)
-        self.proc = subprocess.Popen(self.command(), stdout=subprocess.PIPE, stderr=self._stderr, text=True,
-                                     env=self.env if self.env is not None else dict(os.environ))
+        self.proc = subprocess.Popen(
+            self.command(),
+            stdout=subprocess.PIPE,
+            stderr=self._stderr,
+            text=True,
+            env=self.env if self.env is not None else dict(os.environ),
+        )
         ready = threading.Event()
         self._reader = threading.Thread(target=self._read_stdout, args=(ready,), daemon=True)
         self._reader.start()

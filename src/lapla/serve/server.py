@@ -46,9 +46,18 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from lapla.serve.cameras import CameraMapError, parse_camera_map
 from lapla.serve.proto import API_VERSION, common_pb2, egodriver_pb2, egodriver_pb2_grpc
-from lapla.serve.session import (CameraInfo, InvalidRequest, LimitExceeded, LockedPlanner, SessionError,
-                                 SessionExists, SessionRegistry, SessionSettings, UnknownSession, quat_from_yaw,
-                                 yaw_from_quat)
+from lapla.serve.session import (
+    CameraInfo,
+    InvalidRequest,
+    LimitExceeded,
+    LockedPlanner,
+    SessionError,
+    SessionExists,
+    SessionRegistry,
+    SessionSettings,
+    UnknownSession,
+    yaw_from_quat,
+)
 
 SERVICE_NAME = egodriver_pb2.DESCRIPTOR.services_by_name["EgodriverService"].full_name
 DEFAULT_MAX_MESSAGE_BYTES = 16 * 1024 * 1024
@@ -103,17 +112,33 @@ def camera_from_proto(cam) -> CameraInfo:
     values = [fx, fy, cx, cy, v.x, v.y, v.z, q.w, q.x, q.y, q.z, *forward, *backward, *radial]
     if not all(np.isfinite(values)):
         raise InvalidRequest(f"camera {logical_id!r}: non-finite intrinsics or pose")
-    return CameraInfo(logical_id, int(spec.resolution_w), int(spec.resolution_h), fx, fy, cx, cy,
-                      (v.x, v.y, v.z, q.w, q.x, q.y, q.z), model, forward, backward, radial)
+    return CameraInfo(
+        logical_id,
+        int(spec.resolution_w),
+        int(spec.resolution_h),
+        fx,
+        fy,
+        cx,
+        cy,
+        (v.x, v.y, v.z, q.w, q.x, q.y, q.z),
+        model,
+        forward,
+        backward,
+        radial,
+    )
 
 
 def camera_to_proto(cam: CameraInfo):
     x, y, z, qw, qx, qy, qz = cam.rig_to_camera
     spec = egodriver_pb2.CameraSpec(
-        logical_id=cam.logical_id, resolution_w=cam.width, resolution_h=cam.height,
+        logical_id=cam.logical_id,
+        resolution_w=cam.width,
+        resolution_h=cam.height,
         shutter_type=egodriver_pb2.GLOBAL,
         opencv_pinhole_param=egodriver_pb2.OpenCVPinholeCameraParam(
-            focal_length_x=cam.fx, focal_length_y=cam.fy, principal_point_x=cam.cx, principal_point_y=cam.cy))
+            focal_length_x=cam.fx, focal_length_y=cam.fy, principal_point_x=cam.cx, principal_point_y=cam.cy
+        ),
+    )
     pose = common_pb2.Pose(vec=common_pb2.Vec3(x=x, y=y, z=z), quat=common_pb2.Quat(w=qw, x=qx, y=qy, z=qz))
     return egodriver_pb2.AvailableCamera(intrinsics=spec, rig_to_camera=pose, logical_id=cam.logical_id)
 
@@ -123,8 +148,13 @@ def trajectory_to_proto(poses: np.ndarray, z: float = 0.0):
     rows = np.asarray(poses, np.float64).reshape(-1, 4)
     out = common_pb2.Trajectory()
     half = rows[:, 3] / 2
-    for t, x, y, w, qz in zip(np.round(rows[:, 0]).astype(np.int64).tolist(), rows[:, 1].tolist(), rows[:, 2].tolist(),
-                              np.cos(half).tolist(), np.sin(half).tolist()):
+    for t, x, y, w, qz in zip(
+        np.round(rows[:, 0]).astype(np.int64).tolist(),
+        rows[:, 1].tolist(),
+        rows[:, 2].tolist(),
+        np.cos(half).tolist(),
+        np.sin(half).tolist(),
+    ):
         p = out.poses.add()
         p.timestamp_us = t
         v, q = p.pose.vec, p.pose.quat
@@ -135,8 +165,16 @@ def trajectory_to_proto(poses: np.ndarray, z: float = 0.0):
 
 def trajectory_from_proto(traj) -> list[tuple[int, float, float, float, float]]:
     """common.Trajectory -> [(t_us, x, y, z, yaw), ...]."""
-    return [(int(p.timestamp_us), p.pose.vec.x, p.pose.vec.y, p.pose.vec.z,
-             yaw_from_quat(p.pose.quat.w, p.pose.quat.x, p.pose.quat.y, p.pose.quat.z)) for p in traj.poses]
+    return [
+        (
+            int(p.timestamp_us),
+            p.pose.vec.x,
+            p.pose.vec.y,
+            p.pose.vec.z,
+            yaw_from_quat(p.pose.quat.w, p.pose.quat.x, p.pose.quat.y, p.pose.quat.z),
+        )
+        for p in traj.poses
+    ]
 
 
 class EgodriverServicer(egodriver_pb2_grpc.EgodriverServiceServicer):
@@ -193,8 +231,9 @@ class EgodriverServicer(egodriver_pb2_grpc.EgodriverServiceServicer):
     def submit_recording_ground_truth(self, request, context):
         session = self.registry.get(request.session_uuid)
         gt = request.ground_truth
-        rows = np.asarray([(t, x, y, yaw) for t, x, y, _, yaw in trajectory_from_proto(gt.trajectory)],
-                          np.float64).reshape(-1, 4)
+        rows = np.asarray(
+            [(t, x, y, yaw) for t, x, y, _, yaw in trajectory_from_proto(gt.trajectory)], np.float64
+        ).reshape(-1, 4)
         session.set_ground_truth(rows, gt.timestamp_us)
         return common_pb2.Empty()
 
@@ -208,8 +247,11 @@ class EgodriverServicer(egodriver_pb2_grpc.EgodriverServiceServicer):
             response.trajectory.CopyFrom(trajectory_to_proto(result.poses, result.z))
             for cand in result.candidates:
                 response.debug_info.sampled_trajectories.append(trajectory_to_proto(cand, result.z))
-        info = {**result.debug_info(), "time_query_us": int(request.time_query_us),
-                "handler_s": time.perf_counter() - start}  # the servicer's time, planner included
+        info = {
+            **result.debug_info(),
+            "time_query_us": int(request.time_query_us),
+            "handler_s": time.perf_counter() - start,
+        }  # the servicer's time, planner included
         response.debug_info.unstructured_debug_info = json.dumps(info, sort_keys=True).encode()
         return response
 
@@ -228,8 +270,9 @@ class EgodriverServicer(egodriver_pb2_grpc.EgodriverServiceServicer):
 
 def _git_hash() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
-                             text=True, timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=5
+        )
     except (OSError, subprocess.SubprocessError):
         return ""
     return out.stdout.strip() if out.returncode == 0 else ""
@@ -243,8 +286,11 @@ def version_message(planner, digest: str = "") -> common_pb2.VersionId:
     if digest:
         text += f" sha256:{digest[:16]}"
     text += f"; protocol alpasim_grpc {major}.{minor}.{patch}"
-    return common_pb2.VersionId(version_id=text, git_hash=_git_hash(),
-                                grpc_api_version=common_pb2.VersionId.APIVersion(major=major, minor=minor, patch=patch))
+    return common_pb2.VersionId(
+        version_id=text,
+        git_hash=_git_hash(),
+        grpc_api_version=common_pb2.VersionId.APIVersion(major=major, minor=minor, patch=patch),
+    )
 
 
 def load_planner(planner_uri: str | Path):
@@ -257,22 +303,35 @@ def load_planner(planner_uri: str | Path):
     return (BaselinePlanner if is_baseline(path) else Planner).load(path), artifact_digest(path)
 
 
-def serve(planner, host: str = "127.0.0.1", port: int = 6789, *, max_workers: int = 16,
-          max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, max_sessions: int = 256,
-          settings: SessionSettings | None = None, on_shutdown=None, digest: str = "") -> tuple[grpc.Server, int]:
+def serve(
+    planner,
+    host: str = "127.0.0.1",
+    port: int = 6789,
+    *,
+    max_workers: int = 16,
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    max_sessions: int = 256,
+    settings: SessionSettings | None = None,
+    on_shutdown=None,
+    digest: str = "",
+) -> tuple[grpc.Server, int]:
     """Start the driver service for ``planner`` (a Planner, or a path / models:/ URI to load) on
     ``host:port`` (0 picks a free port); returns the started server and its bound port.
     ``on_shutdown`` (a callable) enables the shut_down RPC. Stop it with :func:`stop`."""
     if isinstance(planner, (str, Path)):
         planner, digest = load_planner(planner)
     registry = SessionRegistry(LockedPlanner(planner), settings, max_sessions)
-    options = [("grpc.max_receive_message_length", int(max_message_bytes)),
-               ("grpc.max_send_message_length", int(max_message_bytes)),
-               ("grpc.so_reuseport", 0)]
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="egodriver"),
-                         options=options)
+    options = [
+        ("grpc.max_receive_message_length", int(max_message_bytes)),
+        ("grpc.max_send_message_length", int(max_message_bytes)),
+        ("grpc.so_reuseport", 0),
+    ]
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="egodriver"), options=options
+    )
     egodriver_pb2_grpc.add_EgodriverServiceServicer_to_server(
-        EgodriverServicer(registry, version_message(planner, digest), on_shutdown), server)
+        EgodriverServicer(registry, version_message(planner, digest), on_shutdown), server
+    )
     health_servicer = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
@@ -305,8 +364,11 @@ def run(args) -> int:
     import signal
     import sys
 
-    logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.basicConfig(
+        level=getattr(logging, args.log_level.upper()),
+        stream=sys.stderr,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
     try:
         planner, digest = load_planner(args.planner)
     except (FileNotFoundError, ValueError, OSError) as e:
@@ -318,13 +380,25 @@ def run(args) -> int:
     except CameraMapError as e:
         print(f"lapla serve: --camera-map: {e}", file=sys.stderr)
         return 2
-    settings = SessionSettings(frame_tolerance_s=args.frame_tolerance_s, output_rate_hz=args.output_rate_hz,
-                               max_image_pixels=args.max_image_pixels, camera_map=camera_map,
-                               allow_missing_cameras=args.allow_missing_cameras)
+    settings = SessionSettings(
+        frame_tolerance_s=args.frame_tolerance_s,
+        output_rate_hz=args.output_rate_hz,
+        max_image_pixels=args.max_image_pixels,
+        camera_map=camera_map,
+        allow_missing_cameras=args.allow_missing_cameras,
+    )
     try:
-        server, port = serve(planner, args.host, args.port, max_workers=args.workers,
-                             max_message_bytes=int(args.max_message_mb * 1024 * 1024), max_sessions=args.max_sessions,
-                             settings=settings, on_shutdown=done.set if args.allow_shutdown else None, digest=digest)
+        server, port = serve(
+            planner,
+            args.host,
+            args.port,
+            max_workers=args.workers,
+            max_message_bytes=int(args.max_message_mb * 1024 * 1024),
+            max_sessions=args.max_sessions,
+            settings=settings,
+            on_shutdown=done.set if args.allow_shutdown else None,
+            digest=digest,
+        )
     except OSError as e:
         print(f"lapla serve: {e}", file=sys.stderr)
         return 1

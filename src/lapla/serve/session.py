@@ -47,7 +47,6 @@ import numpy as np
 from lapla.data.bev import to_ego_frame, wrap_angle
 from lapla.data.images import decode_image
 from lapla.data.route import command_from_points, route_points
-from lapla.data.schema import COMMANDS
 from lapla.serve.cameras import CameraMapError, ViewAdapter, resolve_camera_map
 
 MAX_CAMERA_SIDE = 65_536  # pixels: a declared resolution beyond this is refused at start_session
@@ -83,6 +82,7 @@ def check_time_us(value, what: str = "timestamp") -> int:
 
 
 # ---------------------------------------------------------------- geometry helpers
+
 
 def yaw_from_quat(w: float, x: float, y: float, z: float) -> float:
     """The rotation about +z (yaw) of a quaternion (w, x, y, z); normalised first."""
@@ -134,6 +134,7 @@ def resample_plan(plan: np.ndarray, dt: float, rate_hz: float) -> tuple[np.ndarr
 
 # ---------------------------------------------------------------- cameras
 
+
 @dataclass(frozen=True)
 class CameraInfo:
     """A camera of the rollout: its logical id, resolution, pinhole intrinsics (pixels) and its
@@ -169,10 +170,18 @@ def cameras_from_layout(layout) -> list[CameraInfo]:
         ego_to_cam = np.asarray(spec["ego_to_camera"], np.float64)
         rot_cam_in_rig = ego_to_cam[:3, :3].T  # columns: the camera axes written in the rig frame
         qx, qy, qz, qw = Rotation.from_matrix(rot_cam_in_rig).as_quat()
-        out.append(CameraInfo(name, int(spec["width"]), int(spec["height"]), float(k[0, 0]), float(k[1, 1]),
-                              float(k[0, 2]), float(k[1, 2]),
-                              (float(spec["x"]), float(spec["y"]), float(spec["z"]),
-                               float(qw), float(qx), float(qy), float(qz))))
+        out.append(
+            CameraInfo(
+                name,
+                int(spec["width"]),
+                int(spec["height"]),
+                float(k[0, 0]),
+                float(k[1, 1]),
+                float(k[0, 2]),
+                float(k[1, 2]),
+                (float(spec["x"]), float(spec["y"]), float(spec["z"]), float(qw), float(qx), float(qy), float(qz)),
+            )
+        )
     return out
 
 
@@ -191,6 +200,7 @@ def image_size(data: bytes) -> tuple[int, int]:
 
 
 # ---------------------------------------------------------------- the session
+
 
 @dataclass
 class SessionSettings:
@@ -219,8 +229,15 @@ class DrivePlan:
     notes: dict = field(default_factory=dict)  # the session's camera map, missing views, route notes
 
     def debug_info(self) -> dict:
-        return {"ready": self.ready, "reason": self.reason, "command": self.command, "plan_s": self.plan_s,
-                "frame_times_us": self.frame_times_us, "candidates": len(self.candidates), **self.notes}
+        return {
+            "ready": self.ready,
+            "reason": self.reason,
+            "command": self.command,
+            "plan_s": self.plan_s,
+            "frame_times_us": self.frame_times_us,
+            "candidates": len(self.candidates),
+            **self.notes,
+        }
 
 
 class LockedPlanner:
@@ -236,8 +253,15 @@ class LockedPlanner:
 
 
 class DriveSession:
-    def __init__(self, uuid: str, planner, cameras: list[CameraInfo] | None = None, random_seed: int = 0,
-                 scene_id: str = "", settings: SessionSettings | None = None):
+    def __init__(
+        self,
+        uuid: str,
+        planner,
+        cameras: list[CameraInfo] | None = None,
+        random_seed: int = 0,
+        scene_id: str = "",
+        settings: SessionSettings | None = None,
+    ):
         if not uuid:
             raise InvalidRequest("session_uuid is empty")
         self.uuid, self.planner, self.random_seed, self.scene_id = uuid, planner, int(random_seed), scene_id
@@ -262,21 +286,32 @@ class DriveSession:
             raise InvalidRequest(f"duplicate camera logical_id in {ids}")
         for c in cameras:
             if not (0 <= c.width <= MAX_CAMERA_SIDE and 0 <= c.height <= MAX_CAMERA_SIDE):
-                raise InvalidRequest(f"camera {c.logical_id!r}: {c.width}x{c.height} px is beyond "
-                                     f"{MAX_CAMERA_SIDE} px a side")
+                raise InvalidRequest(
+                    f"camera {c.logical_id!r}: {c.width}x{c.height} px is beyond {MAX_CAMERA_SIDE} px a side"
+                )
             if c.width * c.height > self.settings.max_image_pixels:
-                raise LimitExceeded(f"camera {c.logical_id!r}: {c.width}x{c.height} px exceeds the limit of "
-                                    f"{self.settings.max_image_pixels} pixels")
+                raise LimitExceeded(
+                    f"camera {c.logical_id!r}: {c.width}x{c.height} px exceeds the limit of "
+                    f"{self.settings.max_image_pixels} pixels"
+                )
         self.cameras = {c.logical_id: c for c in cameras}
         try:
-            feeds = resolve_camera_map(self.required, ids, self.settings.camera_map, self.settings.allow_missing_cameras)
+            feeds = resolve_camera_map(
+                self.required, ids, self.settings.camera_map, self.settings.allow_missing_cameras
+            )
             by_role = {c.logical_id: c for c in trained}
-            self.views = {role: ViewAdapter(role, by_role[role], self.cameras[cam])
-                          for role, cam in feeds.items() if cam is not None}
+            self.views = {
+                role: ViewAdapter(role, by_role[role], self.cameras[cam])
+                for role, cam in feeds.items()
+                if cam is not None
+            }
         except CameraMapError as e:
             raise InvalidRequest(str(e)) from None
-        self.black = {role: np.zeros((by_role[role].height, by_role[role].width, 3), np.uint8)  # missing views
-                      for role, cam in feeds.items() if cam is None}
+        self.black = {
+            role: np.zeros((by_role[role].height, by_role[role].width, 3), np.uint8)  # missing views
+            for role, cam in feeds.items()
+            if cam is None
+        }
         self.notes = {"cameras": {role: v.info for role, v in self.views.items()}}
         if self.black:
             self.notes["missing_cameras"] = list(self.black)
@@ -285,7 +320,9 @@ class DriveSession:
             self._roles_of.setdefault(view.source.logical_id, []).append(role)
         self._frames: dict[str, list] = {c: [] for c in self.required}  # (frame_end_us, view), time-ordered
         self._frame_times: dict[str, set[int]] = {}  # per session camera: its recent frames' times
-        self.keep_frames_us = self.history_frames * self.dt_us + self.tolerance_us + int(self.settings.keep_margin_s * 1e6)
+        self.keep_frames_us = (
+            self.history_frames * self.dt_us + self.tolerance_us + int(self.settings.keep_margin_s * 1e6)
+        )
         self._times: list[int] = []  # ego poses, time-ordered
         self._poses: list[tuple[float, float, float, float]] = []  # x, y, z, yaw (local)
         self._speed = 0.0
@@ -315,8 +352,10 @@ class DriveSession:
             image = bytes(image)
             w, h = image_size(image)
             if w * h > self.settings.max_image_pixels:
-                raise LimitExceeded(f"{logical_id}: image of {w}x{h} pixels exceeds the limit of "
-                                    f"{self.settings.max_image_pixels} pixels")
+                raise LimitExceeded(
+                    f"{logical_id}: image of {w}x{h} pixels exceeds the limit of "
+                    f"{self.settings.max_image_pixels} pixels"
+                )
             try:
                 image = decode_image(image)
             except ValueError as e:
@@ -324,8 +363,9 @@ class DriveSession:
         else:
             image = np.asarray(image)
             if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-                raise InvalidRequest(f"{logical_id}: an image array must be (H, W, 3) uint8, got "
-                                     f"{image.shape} {image.dtype}")
+                raise InvalidRequest(
+                    f"{logical_id}: an image array must be (H, W, 3) uint8, got {image.shape} {image.dtype}"
+                )
         roles = self._roles_of.get(logical_id, [])
         try:
             views = [(role, self.views[role].apply(image)) for role in roles]
@@ -333,8 +373,10 @@ class DriveSession:
             raise InvalidRequest(str(e)) from None
         with self._lock:
             if self.last_drive_us is not None and end < self.last_drive_us:
-                raise InvalidRequest(f"{logical_id}: frame_end_us {end} is older than the last drive at "
-                                     f"{self.last_drive_us}: too late to be used")
+                raise InvalidRequest(
+                    f"{logical_id}: frame_end_us {end} is older than the last drive at "
+                    f"{self.last_drive_us}: too late to be used"
+                )
             stored = self._frame_times.setdefault(logical_id, set())
             if end in stored:
                 raise InvalidRequest(f"{logical_id}: a frame with frame_end_us {end} was already submitted")
@@ -345,8 +387,9 @@ class DriveSession:
                 cache = self._frames[role]
                 bisect.insort(cache, (end, view), key=lambda f: f[0])
                 drop = 0
-                while len(cache) - drop > 1 and (cache[drop][0] < horizon
-                                                 or len(cache) - drop > self.settings.max_frames_per_camera):
+                while len(cache) - drop > 1 and (
+                    cache[drop][0] < horizon or len(cache) - drop > self.settings.max_frames_per_camera
+                ):
                     drop += 1
                 del cache[:drop]
 
@@ -373,8 +416,10 @@ class DriveSession:
             speed = float(np.hypot(v[0], v[1]))
         with self._lock:
             if self._times and times[0] < self._times[-1]:
-                raise InvalidRequest(f"out-of-order ego poses: timestamp {times[0]} is before the latest "
-                                     f"submitted pose's {self._times[-1]}")
+                raise InvalidRequest(
+                    f"out-of-order ego poses: timestamp {times[0]} is before the latest "
+                    f"submitted pose's {self._times[-1]}"
+                )
             if self._times and times[0] == self._times[-1]:
                 self._times.pop()
                 self._poses.pop()
@@ -403,13 +448,16 @@ class DriveSession:
         kept = int(np.flatnonzero(finite)[-1]) + 1 if finite.any() else 0
         if not finite[:kept].all():
             bad = int(np.flatnonzero(~finite[:kept])[0])
-            raise InvalidRequest(f"route waypoint {bad} is non-finite but a later one is finite (only trailing "
-                                 "padding may be non-finite)")
+            raise InvalidRequest(
+                f"route waypoint {bad} is non-finite but a later one is finite (only trailing "
+                "padding may be non-finite)"
+            )
         t = check_time_us(timestamp_us, "route timestamp_us")
         with self._lock:
             if self.route_time_us is not None and t < self.route_time_us:
-                raise InvalidRequest(f"out-of-order route: timestamp {t} is before the previous "
-                                     f"route's {self.route_time_us}")
+                raise InvalidRequest(
+                    f"out-of-order route: timestamp {t} is before the previous route's {self.route_time_us}"
+                )
             self.route, self.route_time_us = wp[:kept], t
             self.notes.pop("route", None)
             if kept < len(wp):
@@ -417,8 +465,9 @@ class DriveSession:
             if kept == 0:
                 self.command = "straight"
                 self.route_points, self.route_valid = route_points(np.zeros((0, 2)))
-                self.notes["route"] = (f"the route has no finite waypoint ({len(wp)} submitted): command straight, "
-                                       "no route points")
+                self.notes["route"] = (
+                    f"the route has no finite waypoint ({len(wp)} submitted): command straight, no route points"
+                )
                 return
             points, valid = route_points(wp[:kept])
             if valid:
@@ -452,8 +501,14 @@ class DriveSession:
                 want = time_now_us - k * self.dt_us
                 i = int(np.argmin(np.abs(stamps - want)))
                 if abs(int(stamps[i]) - want) > self.tolerance_us:
-                    return None, None, (f"waiting for camera frames: {cam} has no frame within "
-                                        f"{self.tolerance_us / 1e3:.0f} ms of t-{k * self.dt_us / 1e6:g} s")
+                    return (
+                        None,
+                        None,
+                        (
+                            f"waiting for camera frames: {cam} has no frame within "
+                            f"{self.tolerance_us / 1e3:.0f} ms of t-{k * self.dt_us / 1e6:g} s"
+                        ),
+                    )
                 picked[cam].append(cache[i][1])
                 times[cam].append(int(stamps[i]))
         images = [picked[cam][j] for j in range(self.history_frames + 1) for cam in self.required]
@@ -470,8 +525,12 @@ class DriveSession:
         valid = wanted >= t[0]
         yaw = np.unwrap(p[:, 3])
         world = np.stack([np.interp(wanted, t, p[:, 0]), np.interp(wanted, t, p[:, 1]), np.interp(wanted, t, yaw)], 1)
-        current = (float(world[-1, 0]), float(world[-1, 1]), float(np.interp(t_cur, t, p[:, 2])),
-                   float(wrap_angle(world[-1, 2])))
+        current = (
+            float(world[-1, 0]),
+            float(world[-1, 1]),
+            float(np.interp(t_cur, t, p[:, 2])),
+            float(wrap_angle(world[-1, 2])),
+        )
         hist = to_ego_frame(world, world[-1]).astype(np.float32)
         hist[-1] = 0.0
         return hist, valid, current, t_cur
@@ -486,8 +545,15 @@ class DriveSession:
             if images is None:
                 return None, reason, {}
             hist, valid, current, t_cur = ego
-            obs = {"images": images, "ego_history": hist, "history_valid": valid, "command": self.command,
-                   "route": self.route_points, "route_valid": self.route_valid, "speed": self._speed}
+            obs = {
+                "images": images,
+                "ego_history": hist,
+                "history_valid": valid,
+                "command": self.command,
+                "route": self.route_points,
+                "route_valid": self.route_valid,
+                "speed": self._speed,
+            }
             return obs, "", {"current": current, "t_cur_us": t_cur, "frame_times_us": times}
 
     def drive(self, time_now_us: int, time_query_us: int | None = None) -> DrivePlan:
@@ -495,8 +561,9 @@ class DriveSession:
         now = check_time_us(time_now_us, "time_now_us")
         with self._lock:
             if self.last_drive_us is not None and now < self.last_drive_us:
-                raise InvalidRequest(f"out-of-order drive: time_now_us {now} is before the previous drive's "
-                                     f"{self.last_drive_us}")
+                raise InvalidRequest(
+                    f"out-of-order drive: time_now_us {now} is before the previous drive's {self.last_drive_us}"
+                )
             self.last_drive_us = now
             self.drives += 1
             obs, reason, extra = self.observation(now)
@@ -528,7 +595,9 @@ class SessionRegistry:
         self._sessions: dict[str, DriveSession] = {}
         self._lock = threading.Lock()
 
-    def open(self, uuid: str, cameras: list[CameraInfo] | None, random_seed: int = 0, scene_id: str = "") -> DriveSession:
+    def open(
+        self, uuid: str, cameras: list[CameraInfo] | None, random_seed: int = 0, scene_id: str = ""
+    ) -> DriveSession:
         session = DriveSession(uuid, self.planner, cameras, random_seed, scene_id, self.settings)
         with self._lock:
             if uuid in self._sessions:

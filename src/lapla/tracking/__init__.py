@@ -36,8 +36,8 @@ def project_root() -> Path:
 def tracking_uri(configured: str) -> str:
     uri = os.environ.get("MLFLOW_TRACKING_URI") or configured
     prefix = "sqlite:///"
-    if uri.startswith(prefix) and not uri[len(prefix):].startswith("/"):
-        uri = prefix + str(project_root() / uri[len(prefix):])
+    if uri.startswith(prefix) and not uri[len(prefix) :].startswith("/"):
+        uri = prefix + str(project_root() / uri[len(prefix) :])
     return uri
 
 
@@ -94,10 +94,16 @@ def git_tags() -> dict[str, str]:
     rewrites during a run): ``lapla.git_dirty_files`` names the first few."""
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        top = subprocess.run(["git", "rev-parse", "--show-toplevel"], capture_output=True, text=True,
-                             check=True).stdout.strip()
-        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                                text=True, check=True, cwd=top).stdout
+        top = subprocess.run(
+            ["git", "rev-parse", "--show-toplevel"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=top,
+        ).stdout
     except (OSError, subprocess.CalledProcessError):
         return {}
     outs = pipeline_outputs(top)
@@ -111,8 +117,9 @@ def git_tags() -> dict[str, str]:
 
 def dvc_env_tags() -> dict[str, str]:
     """``dvc.dvc_exp_name`` / ``dvc.dvc_exp_baseline_rev`` under ``dvc exp run``."""
-    return {f"dvc.{var.lower()}": os.environ[var] for var in ("DVC_EXP_NAME", "DVC_EXP_BASELINE_REV")
-            if os.environ.get(var)}
+    return {
+        f"dvc.{var.lower()}": os.environ[var] for var in ("DVC_EXP_NAME", "DVC_EXP_BASELINE_REV") if os.environ.get(var)
+    }
 
 
 class TrackingUnavailable(RuntimeError):
@@ -142,8 +149,10 @@ def check_reachable(uri: str, timeout: float = 5.0) -> None:
             requests.get(uri.rstrip("/") + "/health", timeout=timeout)
         except requests.RequestException as e:
             reason = type(e).__name__ if not e.args else str(e.args[0])[:300]
-            raise TrackingUnavailable(f"the MLflow tracking server {redact(uri)} is unreachable ({reason}); start it, "
-                                      "or point MLFLOW_TRACKING_URI / base.tracking_uri elsewhere") from None
+            raise TrackingUnavailable(
+                f"the MLflow tracking server {redact(uri)} is unreachable ({reason}); start it, "
+                "or point MLFLOW_TRACKING_URI / base.tracking_uri elsewhere"
+            ) from None
     elif scheme in ("postgresql", "mysql", "mssql"):
         import sqlalchemy
 
@@ -169,8 +178,9 @@ def _pipeline_params() -> dict[str, str]:
 
 
 @contextlib.contextmanager
-def stage_run(stage: str, base, params: Mapping, record_dir: str | Path | None = None,
-              run_name: str | None = None) -> Iterator[mlflow.ActiveRun]:
+def stage_run(
+    stage: str, base, params: Mapping, record_dir: str | Path | None = None, run_name: str | None = None
+) -> Iterator[mlflow.ActiveRun]:
     """Open the MLflow run of one stage and yield it (the active run).
 
     The run: params flat with their params.yaml key paths; system metrics on; tags
@@ -213,8 +223,13 @@ def stage_run(stage: str, base, params: Mapping, record_dir: str | Path | None =
     tags.update(lineage.start_tags() if lineage else {"lapla.lineage": "none: not a stage of a DVC project here"})
     ok = False
     try:
-        with mlflow.start_run(experiment_id=experiment_id, run_name=run_name or stage, tags=tags,
-                              parent_run_id=parent_id, log_system_metrics=True) as run:
+        with mlflow.start_run(
+            experiment_id=experiment_id,
+            run_name=run_name or stage,
+            tags=tags,
+            parent_run_id=parent_id,
+            log_system_metrics=True,
+        ) as run:
             items = list(flatten(params).items())
             for i in range(0, len(items), 100):  # the REST API takes at most 100 params a call
                 mlflow.log_params(dict(items[i : i + 100]))
@@ -230,8 +245,16 @@ def stage_run(stage: str, base, params: Mapping, record_dir: str | Path | None =
         out = Path(record_dir or Path(base.reports_dir) / stage) / "mlflow_run.json"
         with atomic_file(out) as f:
             # the URI as configured (relative for the local store), not this machine's absolute path
-            json.dump({"run_id": run.info.run_id, "experiment_id": experiment_id, "parent_run_id": parent_id,
-                       "tracking_uri": redact(configured)}, f, indent=2)
+            json.dump(
+                {
+                    "run_id": run.info.run_id,
+                    "experiment_id": experiment_id,
+                    "parent_run_id": parent_id,
+                    "tracking_uri": redact(configured),
+                },
+                f,
+                indent=2,
+            )
         if lineage:
             outs = lineage.outs()
             client.log_batch(run.info.run_id, tags=[RunTag(f"dvc.outs.{p}", md5) for p, md5 in sorted(outs.items())])

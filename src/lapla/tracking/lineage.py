@@ -43,6 +43,7 @@ def is_data(path: str) -> bool:
 
 # ------------------------------------------------------------------ MLflow datasets with a DVC md5 digest
 
+
 class DVCDatasetSource(DatasetSource):
     """A path tracked by DVC at one md5 (and the git commit of the pipeline that saw it)."""
 
@@ -101,11 +102,15 @@ def dataset_inputs(hashes: dict[str, str], context: str, rev: str | None = None)
     from mlflow.entities import DatasetInput, InputTag
     from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
 
-    return [DatasetInput(DVCDataset(path, md5, rev)._to_mlflow_entity(), tags=[InputTag(MLFLOW_DATASET_CONTEXT, context)])
-            for path, md5 in sorted(hashes.items()) if is_data(path)]
+    return [
+        DatasetInput(DVCDataset(path, md5, rev)._to_mlflow_entity(), tags=[InputTag(MLFLOW_DATASET_CONTEXT, context)])
+        for path, md5 in sorted(hashes.items())
+        if is_data(path)
+    ]
 
 
 # ------------------------------------------------------------------ hashing with DVC
+
 
 def _md5(item) -> str:
     """DVC's md5 of a dep or out as dvc.lock records it (``<md5>.dir`` for a directory)."""
@@ -119,9 +124,9 @@ def _md5(item) -> str:
 class StageLineage:
     addressing: str
     root: Path
-    deps: dict[str, str]                       # path -> md5
-    params: dict[str, dict]                    # params file -> {key: value}
-    stages: list[str]                          # every stage of the project, as DVC addresses them
+    deps: dict[str, str]  # path -> md5
+    params: dict[str, dict]  # params file -> {key: value}
+    stages: list[str]  # every stage of the project, as DVC addresses them
     out_paths: list[str]
     cached_outs: list[str] = field(default_factory=list)  # outs DVC caches (data, models)
     _stage: Any = None
@@ -170,9 +175,17 @@ def stage_lineage(addressing: str, root: str | Path | None = None) -> StageLinea
                 params[dep.def_path] = dep.read_params()
             elif dep.exists:
                 deps[dep.def_path] = _md5(dep)
-        return StageLineage(addressing=stage.addressing, root=root, deps=deps, params=params,
-                            stages=[s.addressing for s in repo.index.stages], out_paths=[o.def_path for o in stage.outs],
-                            cached_outs=[o.def_path for o in stage.outs if o.use_cache], _stage=stage, _repo=repo)
+        return StageLineage(
+            addressing=stage.addressing,
+            root=root,
+            deps=deps,
+            params=params,
+            stages=[s.addressing for s in repo.index.stages],
+            out_paths=[o.def_path for o in stage.outs],
+            cached_outs=[o.def_path for o in stage.outs if o.use_cache],
+            _stage=stage,
+            _repo=repo,
+        )
     except DvcException:
         if repo is not None:
             repo.close()
@@ -180,6 +193,7 @@ def stage_lineage(addressing: str, root: str | Path | None = None) -> StageLinea
 
 
 # ------------------------------------------------------------------ dvc.lock
+
 
 def read_lock(root: str | Path | None = None) -> dict:
     path = Path(root or os.getcwd()) / LOCK_FILE
@@ -198,5 +212,8 @@ def lock_tags(entry: dict) -> dict[str, str]:
 
 def lock_mismatches(run_tags: dict[str, str], entry: dict) -> list[str]:
     """Each lineage tag of ``entry`` the run lacks or records differently ("key: run X, dvc.lock Y")."""
-    return [f"{key}: run {run_tags.get(key, 'missing')}, dvc.lock {value}"
-            for key, value in sorted(lock_tags(entry).items()) if run_tags.get(key) != value]
+    return [
+        f"{key}: run {run_tags.get(key, 'missing')}, dvc.lock {value}"
+        for key, value in sorted(lock_tags(entry).items())
+        if run_tags.get(key) != value
+    ]

@@ -26,8 +26,15 @@ from mlflow.tracking import MlflowClient
 _log = logging.getLogger(__name__)
 _OPEN: list[BufferingClient] = []  # the clients of this stage's loggers, drained when the stage ends
 # error codes of a server that answered and refused the data (re-sending cannot help)
-REJECTED = {"INVALID_PARAMETER_VALUE", "BAD_REQUEST", "RESOURCE_DOES_NOT_EXIST", "RESOURCE_ALREADY_EXISTS",
-            "PERMISSION_DENIED", "UNAUTHENTICATED", "INVALID_STATE"}
+REJECTED = {
+    "INVALID_PARAMETER_VALUE",
+    "BAD_REQUEST",
+    "RESOURCE_DOES_NOT_EXIST",
+    "RESOURCE_ALREADY_EXISTS",
+    "PERMISSION_DENIED",
+    "UNAUTHENTICATED",
+    "INVALID_STATE",
+}
 
 
 class BufferingClient(MlflowClient):
@@ -79,10 +86,16 @@ class BufferingClient(MlflowClient):
                         _log.warning("the tracking server rejected a logged batch: %s", e.message)
                         break
                     if time.monotonic() > deadline:
-                        raise MlflowException(f"{len(failed)} metric batches could not be sent to "
-                                              f"{self.tracking_uri} within {timeout:.0f} s: {e}") from None
-                    _log.warning("tracking server %s unreachable, re-sending %d batches: %s", self.tracking_uri,
-                                 len(failed), type(e).__name__)
+                        raise MlflowException(
+                            f"{len(failed)} metric batches could not be sent to "
+                            f"{self.tracking_uri} within {timeout:.0f} s: {e}"
+                        ) from None
+                    _log.warning(
+                        "tracking server %s unreachable, re-sending %d batches: %s",
+                        self.tracking_uri,
+                        len(failed),
+                        type(e).__name__,
+                    )
                     time.sleep(2.0)
         self.resent += len(failed)
         return len(failed)

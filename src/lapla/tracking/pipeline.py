@@ -84,19 +84,23 @@ def find_parent(client: MlflowClient, experiment_id: str, key: str):
     return runs[0] if runs else None
 
 
-def open_parent(client: MlflowClient, experiment_id: str, key: str, command: str, tags: dict[str, str],
-                params: dict[str, str]) -> str:
+def open_parent(
+    client: MlflowClient, experiment_id: str, key: str, command: str, tags: dict[str, str], params: dict[str, str]
+) -> str:
     """The id of the parent run of pipeline execution ``key`` (created on first use), set RUNNING."""
     run = find_parent(client, experiment_id, key)
     if run is None:
         name = os.environ.get("DVC_EXP_NAME") or f"pipeline {time.strftime('%Y-%m-%d %H:%M:%S')}"
-        run = client.create_run(experiment_id, run_name=name,
-                                tags={**tags, KEY_TAG: key, "lapla.pipeline_command": command, "lapla.stages_ran": ""})
+        run = client.create_run(
+            experiment_id,
+            run_name=name,
+            tags={**tags, KEY_TAG: key, "lapla.pipeline_command": command, "lapla.stages_ran": ""},
+        )
         items = list(params.items())
         for i in range(0, len(items), 100):
             from mlflow.entities import Param
 
-            client.log_batch(run.info.run_id, params=[Param(k, v) for k, v in items[i:i + 100]])
+            client.log_batch(run.info.run_id, params=[Param(k, v) for k, v in items[i : i + 100]])
     elif run.info.status != "RUNNING":
         client.update_run(run.info.run_id, status="RUNNING")
     return run.info.run_id
@@ -170,8 +174,9 @@ def verify_children(client: MlflowClient, experiment_id: str, parent_id: str, ro
     lock = read_lock(root)
     if not lock:
         return
-    children = client.search_runs([experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}'",
-                                  max_results=1000)
+    children = client.search_runs(
+        [experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}'", max_results=1000
+    )
     for child in children:
         tags = child.data.tags
         stage = tags.get("dvc.stage")
@@ -181,4 +186,6 @@ def verify_children(client: MlflowClient, experiment_id: str, parent_id: str, ro
         if entry is None:
             continue
         bad = lock_mismatches(tags, entry)
-        client.set_tag(child.info.run_id, "lapla.lineage.dvc_lock", "match" if not bad else "mismatch: " + "; ".join(bad))
+        client.set_tag(
+            child.info.run_id, "lapla.lineage.dvc_lock", "match" if not bad else "mismatch: " + "; ".join(bad)
+        )

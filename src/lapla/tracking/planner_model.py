@@ -49,8 +49,11 @@ def observation(row: dict) -> dict:
         command = int(command)
     if isinstance(command, str) and command not in COMMANDS:
         raise ValueError(f"command = {command!r}: expected one of {list(COMMANDS)} or 0..{len(COMMANDS) - 1}")
-    obs = {"images": [_image(v) for v in row["images"]],
-           "ego_history": np.asarray(_nested(row["ego_history"]), np.float32), "command": command}
+    obs = {
+        "images": [_image(v) for v in row["images"]],
+        "ego_history": np.asarray(_nested(row["ego_history"]), np.float32),
+        "command": command,
+    }
     valid = row.get("history_valid")
     if valid is not None and not (isinstance(valid, float) and np.isnan(valid)):
         obs["history_valid"] = np.asarray(_nested(valid), bool)
@@ -73,8 +76,12 @@ class PlannerModel(mlflow.pyfunc.PythonModel):
         out = []
         for row in rows:
             result = self.planner.plan(observation(row))
-            out.append({"plan": result["plan"].astype(float).tolist(),
-                        "candidates": result["candidates"].astype(float).tolist()})
+            out.append(
+                {
+                    "plan": result["plan"].astype(float).tolist(),
+                    "candidates": result["candidates"].astype(float).tolist(),
+                }
+            )
         return pd.DataFrame(out, columns=["plan", "candidates"])
 
 

@@ -85,13 +85,21 @@ def version_metrics(client: MlflowClient, version) -> dict[str, float]:
 def _version_summary(version, metrics: dict[str, float]) -> dict | None:
     if version is None:
         return None
-    return {"version": int(version.version), "artifact_digest": version.tags.get("lapla.artifact_digest"),
-            "dvc_md5": version.tags.get("lapla.dvc_md5"),
-            "metrics": {k: metrics[k] for k in (SR, FAULT, L2) if k in metrics}}
+    return {
+        "version": int(version.version),
+        "artifact_digest": version.tags.get("lapla.artifact_digest"),
+        "dvc_md5": version.tags.get("lapla.dvc_md5"),
+        "metrics": {k: metrics[k] for k in (SR, FAULT, L2) if k in metrics},
+    }
 
 
-def evaluate(candidate, champion, gates, metrics: dict[str, float] | None = None,
-             champion_metrics: dict[str, float] | None = None) -> list[dict]:
+def evaluate(
+    candidate,
+    champion,
+    gates,
+    metrics: dict[str, float] | None = None,
+    champion_metrics: dict[str, float] | None = None,
+) -> list[dict]:
     """The gate's checks of ``candidate`` (its evaluation ``metrics``) against ``champion`` (None: no
     champion yet; its ``champion_metrics``); each ``{"gate", "passed", "reason", ...numbers}``."""
     checks: list[dict] = []
@@ -105,38 +113,70 @@ def evaluate(candidate, champion, gates, metrics: dict[str, float] | None = None
     for kind, keys in needs.items():
         missing = [k for k in keys if metrics.get(k) is None]
         present = tags.get(f"lapla.{kind}") == "present" and not missing
-        check(f"{kind}_present", present, f"{kind} present" if present else
-              f"{kind} missing (the version has no {', '.join(missing) or kind} recorded)")
+        check(
+            f"{kind}_present",
+            present,
+            f"{kind} present"
+            if present
+            else f"{kind} missing (the version has no {', '.join(missing) or kind} recorded)",
+        )
     digest = tags.get("lapla.artifact_digest")
     scored = {kind: tags.get(f"lapla.{kind}.planner_digest") for kind in needs}
     same = bool(digest) and all(d == digest for d in scored.values())
-    check("same_artifact", same, "both evaluations scored this artifact" if same else
-          "the evaluations did not score this artifact: " + ", ".join(
-              f"{k} {(d or 'none')[:12]}" for k, d in scored.items()) + f" vs artifact {(digest or 'none')[:12]}",
-          artifact_digest=digest, **{f"{k}_digest": d for k, d in scored.items()})
+    check(
+        "same_artifact",
+        same,
+        "both evaluations scored this artifact"
+        if same
+        else "the evaluations did not score this artifact: "
+        + ", ".join(f"{k} {(d or 'none')[:12]}" for k, d in scored.items())
+        + f" vs artifact {(digest or 'none')[:12]}",
+        artifact_digest=digest,
+        **{f"{k}_digest": d for k, d in scored.items()},
+    )
     l2 = metrics.get(L2)
     if l2 is not None:
-        check("open_loop_l2_3s", l2 <= gates.max_open_l2_3s,
-              f"open-loop L2@3s {l2:.3f} m {'<=' if l2 <= gates.max_open_l2_3s else '>'} limit {gates.max_open_l2_3s} m",
-              value=l2, limit=gates.max_open_l2_3s)
+        check(
+            "open_loop_l2_3s",
+            l2 <= gates.max_open_l2_3s,
+            f"open-loop L2@3s {l2:.3f} m {'<=' if l2 <= gates.max_open_l2_3s else '>'} limit {gates.max_open_l2_3s} m",
+            value=l2,
+            limit=gates.max_open_l2_3s,
+        )
     fault = metrics.get(FAULT)
     if fault is not None:
         ok = fault <= gates.max_fault_collision_rate
-        check("fault_collision_rate", ok, f"fault-collision rate {fault:.2f} % {'<=' if ok else '>'} limit "
-              f"{gates.max_fault_collision_rate} %", value=fault, limit=gates.max_fault_collision_rate)
+        check(
+            "fault_collision_rate",
+            ok,
+            f"fault-collision rate {fault:.2f} % {'<=' if ok else '>'} limit {gates.max_fault_collision_rate} %",
+            value=fault,
+            limit=gates.max_fault_collision_rate,
+        )
     sr = metrics.get(SR)
     if sr is not None:
         if champion is None:
             check("success_rate_vs_champion", True, "no champion yet", value=sr)
         elif (champ_sr := champion_metrics.get(SR)) is None:
-            check("success_rate_vs_champion", True, f"champion v{champion.version} has no closed-loop success rate",
-                  value=sr, champion_version=int(champion.version))
+            check(
+                "success_rate_vs_champion",
+                True,
+                f"champion v{champion.version} has no closed-loop success rate",
+                value=sr,
+                champion_version=int(champion.version),
+            )
         else:
             need = champ_sr + gates.sr_margin
-            check("success_rate_vs_champion", sr >= need,
-                  f"closed-loop success rate {sr:.2f} % {'>=' if sr >= need else '<'} champion v{champion.version}'s "
-                  f"{champ_sr:.2f} % + margin {gates.sr_margin}", value=sr, champion=champ_sr, margin=gates.sr_margin,
-                  champion_version=int(champion.version))
+            check(
+                "success_rate_vs_champion",
+                sr >= need,
+                f"closed-loop success rate {sr:.2f} % {'>=' if sr >= need else '<'} champion v{champion.version}'s "
+                f"{champ_sr:.2f} % + margin {gates.sr_margin}",
+                value=sr,
+                champion=champ_sr,
+                margin=gates.sr_margin,
+                champion_version=int(champion.version),
+            )
     if champion is not None and str(champion.version) == str(candidate.version):
         check("not_champion_already", False, f"v{candidate.version} is the champion already")
     return checks
@@ -167,8 +207,11 @@ def promotion_lock(client: MlflowClient, name: str, timeout: float = 120.0, stal
     deadline = time.monotonic() + timeout
     while True:
         try:
-            client.create_registered_model(lock, tags={"holder": holder, "acquired_at": f"{time.time():.3f}"},
-                                           description=f"held while `lapla promote` moves an alias of {name}")
+            client.create_registered_model(
+                lock,
+                tags={"holder": holder, "acquired_at": f"{time.time():.3f}"},
+                description=f"held while `lapla promote` moves an alias of {name}",
+            )
             break
         except MlflowException as e:
             if e.error_code != "RESOURCE_ALREADY_EXISTS":
@@ -183,8 +226,9 @@ def promotion_lock(client: MlflowClient, name: str, timeout: float = 120.0, stal
                 client.delete_registered_model(lock)
             continue
         if time.monotonic() > deadline:
-            raise PromotionError(f"the promotion lock {lock} is held by {held.tags.get('holder')} "
-                                 f"({age:.0f} s); try again later")
+            raise PromotionError(
+                f"the promotion lock {lock} is held by {held.tags.get('holder')} ({age:.0f} s); try again later"
+            )
         time.sleep(0.2)
     try:
         yield
@@ -228,8 +272,16 @@ def _write(path: str | Path | None, decision: dict) -> None:
             json.dump(decision, f, indent=2, sort_keys=True)
 
 
-def promote(client: MlflowClient, name: str, gates, version=None, candidate_alias: str = "candidate",
-            champion_alias: str = "champion", dry_run: bool = False, decision_path: str | Path | None = None) -> dict:
+def promote(
+    client: MlflowClient,
+    name: str,
+    gates,
+    version=None,
+    candidate_alias: str = "candidate",
+    champion_alias: str = "champion",
+    dry_run: bool = False,
+    decision_path: str | Path | None = None,
+) -> dict:
     """Judge ``version`` (default: the one at ``candidate_alias``) against the champion and move
     ``champion_alias`` to it when every gate passes. Returns (and writes) the decision."""
     if version is None:
@@ -249,14 +301,25 @@ def promote(client: MlflowClient, name: str, gates, version=None, candidate_alia
         stamp = _now()
         before = int(champion.version) if champion is not None else None
         promoted = passed and not dry_run
-        decision = {"action": "promote", "model": name, "version": int(candidate.version), "dry_run": dry_run,
-                    "decision": ("would promote" if passed else "refused") if dry_run else
-                                ("promoted" if passed else "refused"),
-                    "promoted": promoted, "reasons": reasons, "checks": checks, "champion_alias": champion_alias,
-                    "candidate": _version_summary(candidate, metrics),
-                    "champion": _version_summary(champion, champion_metrics),
-                    "champion_before": before, "champion_after": int(candidate.version) if promoted else before,
-                    "gates": gates.model_dump(), "time": stamp}
+        decision = {
+            "action": "promote",
+            "model": name,
+            "version": int(candidate.version),
+            "dry_run": dry_run,
+            "decision": ("would promote" if passed else "refused")
+            if dry_run
+            else ("promoted" if passed else "refused"),
+            "promoted": promoted,
+            "reasons": reasons,
+            "checks": checks,
+            "champion_alias": champion_alias,
+            "candidate": _version_summary(candidate, metrics),
+            "champion": _version_summary(champion, champion_metrics),
+            "champion_before": before,
+            "champion_after": int(candidate.version) if promoted else before,
+            "gates": gates.model_dump(),
+            "time": stamp,
+        }
         rejudged = not passed and champion is not None and champion.version == candidate.version
         if rejudged:  # the champion itself judged again and refused: it stays champion, its decision stands
             decision["decision"] = "refused (stays champion)"
@@ -265,12 +328,17 @@ def promote(client: MlflowClient, name: str, gates, version=None, candidate_alia
             if rejudged:
                 client.set_model_version_tag(name, v, PREFIX + "rejudged", f"{stamp}: refused: {'; '.join(reasons)}")
             else:  # a few tags to read at a glance and to filter by; the whole decision is the description
-                for key, value in {"decision": decision["decision"], "reasons": "; ".join(reasons), "time": stamp,
-                                   "champion_before": str(before) if before is not None else "none"}.items():
+                for key, value in {
+                    "decision": decision["decision"],
+                    "reasons": "; ".join(reasons),
+                    "time": stamp,
+                    "champion_before": str(before) if before is not None else "none",
+                }.items():
                     client.set_model_version_tag(name, v, PREFIX + key, value)
             if promoted:
-                client.set_model_version_tag(name, v, PREFIX + "previous_champion",
-                                             str(before) if before is not None else "none")
+                client.set_model_version_tag(
+                    name, v, PREFIX + "previous_champion", str(before) if before is not None else "none"
+                )
             _record(client, name, v, decision)
             if promoted:
                 client.set_registered_model_alias(name, champion_alias, v)  # last: the one visible change
@@ -278,8 +346,9 @@ def promote(client: MlflowClient, name: str, gates, version=None, candidate_alia
     return decision
 
 
-def rollback(client: MlflowClient, name: str, champion_alias: str = "champion",
-             decision_path: str | Path | None = None) -> dict:
+def rollback(
+    client: MlflowClient, name: str, champion_alias: str = "champion", decision_path: str | Path | None = None
+) -> dict:
     """Point ``champion_alias`` back at the champion before the current one."""
     with promotion_lock(client, name):
         current = _alias_version(client, name, champion_alias)
@@ -287,18 +356,27 @@ def rollback(client: MlflowClient, name: str, champion_alias: str = "champion",
             raise PromotionError(f"{name} has no @{champion_alias}: nothing to roll back")
         previous = current.tags.get(PREFIX + "previous_champion")
         if not previous or previous == "none":
-            raise PromotionError(f"{name} v{current.version} was the first @{champion_alias}: no previous champion "
-                                 "to restore")
+            raise PromotionError(
+                f"{name} v{current.version} was the first @{champion_alias}: no previous champion to restore"
+            )
         restored = _get_version(client, name, previous)
         stamp = _now()
-        decision = {"action": "rollback", "model": name, "version": int(restored.version), "dry_run": False,
-                    "decision": "rolled back", "promoted": False,
-                    "reasons": [f"rollback: v{current.version} -> v{restored.version}"], "checks": [],
-                    "champion_alias": champion_alias,
-                    "candidate": _version_summary(restored, version_metrics(client, restored)),
-                    "champion": _version_summary(current, version_metrics(client, current)),
-                    "champion_before": int(current.version),
-                    "champion_after": int(restored.version), "time": stamp}
+        decision = {
+            "action": "rollback",
+            "model": name,
+            "version": int(restored.version),
+            "dry_run": False,
+            "decision": "rolled back",
+            "promoted": False,
+            "reasons": [f"rollback: v{current.version} -> v{restored.version}"],
+            "checks": [],
+            "champion_alias": champion_alias,
+            "candidate": _version_summary(restored, version_metrics(client, restored)),
+            "champion": _version_summary(current, version_metrics(client, current)),
+            "champion_before": int(current.version),
+            "champion_after": int(restored.version),
+            "time": stamp,
+        }
         client.set_model_version_tag(name, current.version, PREFIX + "decision", "rolled back")
         client.set_model_version_tag(name, current.version, PREFIX + "rolled_back", stamp)
         client.set_model_version_tag(name, restored.version, PREFIX + "restored", stamp)
@@ -314,7 +392,9 @@ def describe(decision: dict) -> str:
     head = f"{d['model']} v{d['version']}: {d['decision']}"
     if d["action"] == "rollback":
         return f"{d['model']}: @{d['champion_alias']} rolled back v{d['champion_before']} -> v{d['champion_after']}"
-    lines = [head + (f" (@{d['champion_alias']} v{d['champion_before']} -> v{d['champion_after']})" if d["promoted"] else "")]
+    lines = [
+        head + (f" (@{d['champion_alias']} v{d['champion_before']} -> v{d['champion_after']})" if d["promoted"] else "")
+    ]
     lines += [f"  {'ok  ' if c['passed'] else 'FAIL'} {c['reason']}" for c in d["checks"]]
     return "\n".join(lines)
 
@@ -347,8 +427,16 @@ def cli(args) -> int:
         if args.rollback:
             decision = rollback(client, name, params.champion_alias, params.decision)
         else:
-            decision = promote(client, name, params.gates, args.version, params.candidate_alias, params.champion_alias,
-                               dry_run=args.dry_run or params.dry_run, decision_path=params.decision)
+            decision = promote(
+                client,
+                name,
+                params.gates,
+                args.version,
+                params.candidate_alias,
+                params.champion_alias,
+                dry_run=args.dry_run or params.dry_run,
+                decision_path=params.decision,
+            )
     except PromotionError as e:
         print(f"lapla: {e}", file=sys.stderr)
         return 2

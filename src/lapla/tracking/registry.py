@@ -27,7 +27,9 @@ def register_artifact(name: str, artifact_path: str, sha256: str, alias: str, ta
     else:
         run = mlflow.active_run()
         version = client.create_model_version(
-            name, source=mlflow.get_artifact_uri(artifact_path), run_id=run.info.run_id,
+            name,
+            source=mlflow.get_artifact_uri(artifact_path),
+            run_id=run.info.run_id,
             tags={"artifact_sha256": sha256, **(tags or {})},
         )
     client.set_registered_model_alias(name, alias, version.version)
@@ -38,8 +40,20 @@ def register_artifact(name: str, artifact_path: str, sha256: str, alias: str, ta
 
 PLANNER_MODEL_FILE = Path(__file__).with_name("planner_model.py")
 OPEN_ROW = "LaPla {variant} (N=1 plan)"  # the eval_open row of the planner's own plan
-REQUIREMENTS = ("mlflow", "torch", "transformers", "peft", "lightning", "safetensors", "tokenizers",
-                "vector-quantize-pytorch", "pydantic", "numpy", "pandas", "opencv-python-headless")
+REQUIREMENTS = (
+    "mlflow",
+    "torch",
+    "transformers",
+    "peft",
+    "lightning",
+    "safetensors",
+    "tokenizers",
+    "vector-quantize-pytorch",
+    "pydantic",
+    "numpy",
+    "pandas",
+    "opencv-python-headless",
+)
 
 
 class RegistrationError(ValueError):
@@ -107,8 +121,11 @@ def read_eval_closed(path: str | Path) -> dict | None:
         raise RegistrationError(f"{path}: missing planner_digest (the scored planner's artifact digest)")
     for key in ("success_rate", "fault_collision_rate"):
         _number(path, data, "closed_loop", key)
-    metrics = {f"closed_loop/{k}": float(v) for k, v in data["closed_loop"].items()
-               if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}
+    metrics = {
+        f"closed_loop/{k}": float(v)
+        for k, v in data["closed_loop"].items()
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    }
     if isinstance(data.get("scenarios"), int):
         metrics["closed_loop/scenarios"] = float(data["scenarios"])
     return {"planner_digest": data["planner_digest"], "metrics": metrics, "run_id": _run_id_beside(path)}
@@ -118,11 +135,18 @@ def planner_signature():
     from mlflow.models import ModelSignature
     from mlflow.types.schema import Array, ColSpec, DataType, Schema
 
-    inputs = Schema([ColSpec(Array(DataType.string), "images"), ColSpec(Array(Array(DataType.double)), "ego_history"),
-                     ColSpec(DataType.string, "command"), ColSpec(Array(DataType.boolean), "history_valid", required=False),
-                     ColSpec(Array(Array(DataType.double)), "route", required=False)])
-    outputs = Schema([ColSpec(Array(Array(DataType.double)), "plan"),
-                      ColSpec(Array(Array(Array(DataType.double))), "candidates")])
+    inputs = Schema(
+        [
+            ColSpec(Array(DataType.string), "images"),
+            ColSpec(Array(Array(DataType.double)), "ego_history"),
+            ColSpec(DataType.string, "command"),
+            ColSpec(Array(DataType.boolean), "history_valid", required=False),
+            ColSpec(Array(Array(DataType.double)), "route", required=False),
+        ]
+    )
+    outputs = Schema(
+        [ColSpec(Array(Array(DataType.double)), "plan"), ColSpec(Array(Array(Array(DataType.double))), "candidates")]
+    )
     return ModelSignature(inputs, outputs)
 
 
@@ -142,8 +166,16 @@ def input_example(planner_dir: str | Path):
     steps = layout["history_steps"]
     history = [[-5.0 * layout["dt"] * (steps - i), 0.0, 0.0] for i in range(steps + 1)]
     route = [[5.0 * (i + 1), 0.0] for i in range(ROUTE_POINTS)]
-    return pd.DataFrame([{"images": [base64.b64encode(png).decode()] * n, "ego_history": history, "command": "straight",
-                          "route": route}])
+    return pd.DataFrame(
+        [
+            {
+                "images": [base64.b64encode(png).decode()] * n,
+                "ego_history": history,
+                "command": "straight",
+                "route": route,
+            }
+        ]
+    )
 
 
 def pip_requirements() -> list[str]:
@@ -158,9 +190,13 @@ def pip_requirements() -> list[str]:
     return out
 
 
-HEADLINE = (("closed_loop/success_rate", "closed-loop SR", "%"), ("closed_loop/fault_collision_rate", "FC", "%"),
-            ("closed_loop/offroad_rate", "OR", "%"), ("closed_loop/route_completion", "RC", "%"),
-            ("open_loop/uniad/l2_3s", "open-loop UniAD L2@3s", "m"))
+HEADLINE = (
+    ("closed_loop/success_rate", "closed-loop SR", "%"),
+    ("closed_loop/fault_collision_rate", "FC", "%"),
+    ("closed_loop/offroad_rate", "OR", "%"),
+    ("closed_loop/route_completion", "RC", "%"),
+    ("open_loop/uniad/l2_3s", "open-loop UniAD L2@3s", "m"),
+)
 
 
 def version_intro(variant: str, digest: str, tags: dict, metrics: dict) -> str:
@@ -169,13 +205,23 @@ def version_intro(variant: str, digest: str, tags: dict, metrics: dict) -> str:
     numbers = ", ".join(f"{label} {metrics[k]:.2f} {unit}" for k, label, unit in HEADLINE if k in metrics)
     commit = tags.get("mlflow.source.git.commit", "")[:12] or "unknown"
     missing = [k for k in ("eval_open", "eval_closed") if tags.get(f"lapla.{k}") == "missing"]
-    return (f"LaPla planner `{variant}`, artifact `{digest[:12]}`, commit `{commit}`: {numbers or 'no evaluation'}"
-            + (f" (missing: {', '.join(missing)})" if missing else "") + ". Every evaluation metric is in the "
-            "logged model's metrics.")
+    return (
+        f"LaPla planner `{variant}`, artifact `{digest[:12]}`, commit `{commit}`: {numbers or 'no evaluation'}"
+        + (f" (missing: {', '.join(missing)})" if missing else "")
+        + ". Every evaluation metric is in the "
+        "logged model's metrics."
+    )
 
 
-def register_planner(planner_dir: str | Path, eval_open: str | Path, eval_closed: str | Path, name: str = "lapla-planner",
-                     alias: str = "candidate", lineage: dict[str, str] | None = None, dvc_md5: str | None = None) -> dict:
+def register_planner(
+    planner_dir: str | Path,
+    eval_open: str | Path,
+    eval_closed: str | Path,
+    name: str = "lapla-planner",
+    alias: str = "candidate",
+    lineage: dict[str, str] | None = None,
+    dvc_md5: str | None = None,
+) -> dict:
     """Register the planner at ``planner_dir`` as a version of ``name`` (a pyfunc model whose
     artifact is the planner directory), point ``alias`` at it and return its record. Call inside
     the register stage's active run. Both evaluations' metrics (stable names,
@@ -198,9 +244,14 @@ def register_planner(planner_dir: str | Path, eval_open: str | Path, eval_closed
     variant = config["vla"]["variant"]
     evals = {"eval_open": read_eval_open(eval_open, variant), "eval_closed": read_eval_closed(eval_closed)}
     metrics: dict[str, float] = {}
-    tags = {"lapla.artifact_digest": digest, "lapla.prior_sha256": config["prior_sha256"], "lapla.variant": variant,
-            "lapla.config_hash": config.get("config_hash", ""), "lapla.dvc_md5": dvc_md5 or "unknown",
-            **(lineage or {})}
+    tags = {
+        "lapla.artifact_digest": digest,
+        "lapla.prior_sha256": config["prior_sha256"],
+        "lapla.variant": variant,
+        "lapla.config_hash": config.get("config_hash", ""),
+        "lapla.dvc_md5": dvc_md5 or "unknown",
+        **(lineage or {}),
+    }
     for kind, ev in evals.items():
         if ev is None:
             tags[f"lapla.{kind}"] = "missing"
@@ -211,23 +262,33 @@ def register_planner(planner_dir: str | Path, eval_open: str | Path, eval_closed
             tags[f"lapla.{kind}.run_id"] = ev["run_id"]
         metrics.update(ev["metrics"])
     model_tags = {k: tags.pop(k) for k in list(tags) if k.startswith("dvc.deps.")}  # the model's data lineage
-    key_src = json.dumps({"digest": digest, "evals": {k: v and {"d": v["planner_digest"], "m": v["metrics"]}
-                                                       for k, v in evals.items()}}, sort_keys=True)
+    key_src = json.dumps(
+        {"digest": digest, "evals": {k: v and {"d": v["planner_digest"], "m": v["metrics"]} for k, v in evals.items()}},
+        sort_keys=True,
+    )
     tags["lapla.registration_key"] = hashlib.sha256(key_src.encode()).hexdigest()
     client = MlflowClient()
     run = mlflow.active_run()
     if metrics:
         mlflow.log_metrics(metrics)
-    existing = [v for v in client.search_model_versions(f"name='{name}'")
-                if v.tags.get("lapla.registration_key") == tags["lapla.registration_key"]]
+    existing = [
+        v
+        for v in client.search_model_versions(f"name='{name}'")
+        if v.tags.get("lapla.registration_key") == tags["lapla.registration_key"]
+    ]
     if existing:
         version = max(existing, key=lambda v: int(v.version))
         reused = True
     else:
         info = mlflow.pyfunc.log_model(
-            name="planner", python_model=str(PLANNER_MODEL_FILE), artifacts={"planner": str(planner_dir)},
-            signature=planner_signature(), input_example=input_example(planner_dir),
-            pip_requirements=pip_requirements(), metadata={"lapla_artifact_digest": digest, "variant": variant})
+            name="planner",
+            python_model=str(PLANNER_MODEL_FILE),
+            artifacts={"planner": str(planner_dir)},
+            signature=planner_signature(),
+            input_example=input_example(planner_dir),
+            pip_requirements=pip_requirements(),
+            metadata={"lapla_artifact_digest": digest, "variant": variant},
+        )
         if metrics:  # the version's metrics: shown on the logged model's page, the version's source model
             mlflow.log_metrics(metrics, model_id=info.model_id)
         if model_tags:
@@ -236,7 +297,16 @@ def register_planner(planner_dir: str | Path, eval_open: str | Path, eval_closed
         client.update_model_version(name, version.version, description=version_intro(variant, digest, tags, metrics))
         reused = False
     client.set_registered_model_alias(name, alias, version.version)
-    return {"registered_model": name, "version": int(version.version), "alias": alias, "reused": reused,
-            "artifact_digest": digest, "dvc_md5": tags["lapla.dvc_md5"], "prior_sha256": config["prior_sha256"],
-            "variant": variant, "evaluations": {k: ("present" if v else "missing") for k, v in evals.items()},
-            "metrics": metrics, "register_run_id": run.info.run_id}
+    return {
+        "registered_model": name,
+        "version": int(version.version),
+        "alias": alias,
+        "reused": reused,
+        "artifact_digest": digest,
+        "dvc_md5": tags["lapla.dvc_md5"],
+        "prior_sha256": config["prior_sha256"],
+        "variant": variant,
+        "evaluations": {k: ("present" if v else "missing") for k, v in evals.items()},
+        "metrics": metrics,
+        "register_run_id": run.info.run_id,
+    }

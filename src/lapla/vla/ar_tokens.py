@@ -45,7 +45,7 @@ from transformers.models.emu3.modeling_emu3 import Emu3TextModel
 from lapla.prior import kdisk
 from lapla.vla.heads import MLP, with_heading
 from lapla.vla.model import LaPlaModel, adapt_backbone
-from lapla.vla.sequence import IGNORE, SequenceLayout, instruction_table
+from lapla.vla.sequence import IGNORE
 
 _CODEBOOK: np.ndarray | None = None
 RESERVED = "<|lapla_reserved_{:06d}|>"
@@ -75,16 +75,18 @@ def fit_codebook(future_poses: np.ndarray, size: int, seed: int = 0, valid: np.n
     return kdisk.fit_kdisk(motions.reshape(-1, 3), size, seed=seed)
 
 
-def fit_train_codebook(train_enc, size: int, seed: int, corpus: str = "frames", corpus_dir: str | None = None,
-                       layout=None) -> np.ndarray:
+def fit_train_codebook(
+    train_enc, size: int, seed: int, corpus: str = "frames", corpus_dir: str | None = None, layout=None
+) -> np.ndarray:
     """:func:`fit_vocabulary`, made current for the next :class:`ARTokensModel`."""
     codebook = fit_vocabulary(train_enc, size, seed, corpus, corpus_dir, layout)
     set_codebook(codebook)
     return codebook
 
 
-def fit_vocabulary(train_enc, size: int, seed: int, corpus: str = "frames", corpus_dir: str | None = None,
-                   layout=None) -> np.ndarray:
+def fit_vocabulary(
+    train_enc, size: int, seed: int, corpus: str = "frames", corpus_dir: str | None = None, layout=None
+) -> np.ndarray:
     """The action vocabulary: K-Disk on the local motions of the train split's frame futures
     (``corpus = "frames"``), or of the prior's training windows (``"prior"``: the train split of
     the trajectory corpus under ``corpus_dir``, cut as the prior cuts them, ``layout``'s P, F, dt)."""
@@ -205,8 +207,10 @@ def install_action_vocabulary(backbone, tokenizer, k: int, seed: int) -> list[in
         tokenizer.add_tokens([RESERVED.format(i) for i in range(v - len(tokenizer))], special_tokens=True)
     ids = add_action_tokens(tokenizer, k)
     if ids != list(range(v, v + k)):
-        raise ValueError(f"action token ids {ids[0]}..{ids[-1]} do not follow the backbone's {v} embedding rows "
-                         f"(tokenizer of {len(tokenizer)} tokens)")
+        raise ValueError(
+            f"action token ids {ids[0]}..{ids[-1]} do not follow the backbone's {v} embedding rows "
+            f"(tokenizer of {len(tokenizer)} tokens)"
+        )
     g = torch.Generator().manual_seed(seed)
     head = backbone.lm_head
     backbone.set_input_embeddings(ExtendedEmbedding(emb, _new_rows(emb.weight, k, g)))
@@ -231,13 +235,25 @@ class ARTokensModel(LaPlaModel):
     Shares :class:`LaPlaModel`'s helpers (embed, history_latents, train, trainable_*), not its
     heads: ``__init__`` builds only what this variant has."""
 
-    def __init__(self, backbone, tokenizer, prior, params, future_steps: int, history_steps: int, n_visual: int,
-                 dt: float, codebook: np.ndarray | None = None):
+    def __init__(
+        self,
+        backbone,
+        tokenizer,
+        prior,
+        params,
+        future_steps: int,
+        history_steps: int,
+        n_visual: int,
+        dt: float,
+        codebook: np.ndarray | None = None,
+    ):
         nn.Module.__init__(self)
         codebook = _CODEBOOK if codebook is None else codebook
         if codebook is None:
-            raise ValueError("ar_tokens needs its K-Disk codebook: fit_vla fits it on the train split "
-                             "(fit_train_codebook), Planner.load reads it from the artifact (set_codebook)")
+            raise ValueError(
+                "ar_tokens needs its K-Disk codebook: fit_vla fits it on the train split "
+                "(fit_train_codebook), Planner.load reads it from the artifact (set_codebook)"
+            )
         self.params, self.variant = params, params.variant
         self.T, self.P = future_steps, history_steps
         self.emu = adapt_backbone(backbone, params)
@@ -302,8 +318,11 @@ class ARTokensModel(LaPlaModel):
         steps = qs + torch.arange(self.T - 1, device=h.device)
         pos = torch.cat([last[:, None], steps[None].expand(b, -1)], dim=1)  # B T
         hp = h.gather(1, pos[..., None].expand(-1, -1, h.shape[-1]))
-        out = {"action_logits": self.emu.lm_head(hp), "action_labels": ids.masked_fill(~ok, IGNORE),
-               "action_codes": codes}
+        out = {
+            "action_logits": self.emu.lm_head(hp),
+            "action_labels": ids.masked_fill(~ok, IGNORE),
+            "action_codes": codes,
+        }
         if use_vqa:
             start = self.seq.prefix_length - 1  # the last action token predicts the first VQA token
             out["vqa_logits"] = self.emu.lm_head(h[:, start : start + batch["vqa_ids"].shape[1]])
@@ -351,11 +370,16 @@ class ARTokensModel(LaPlaModel):
     # ------------------------------------------------------------------ state
     def parameter_counts(self) -> dict[str, int]:
         named = list(self.emu.named_parameters())
-        return {"backbone": sum(p.numel() for n, p in named if "lora_" not in n and "new_rows" not in n),
-                "trainable": sum(p.numel() for p in self.parameters() if p.requires_grad),
-                "lora": sum(p.numel() for n, p in named if "lora_" in n),
-                "action_rows": sum(p.numel() for n, p in named if "new_rows" in n)}
+        return {
+            "backbone": sum(p.numel() for n, p in named if "lora_" not in n and "new_rows" not in n),
+            "trainable": sum(p.numel() for p in self.parameters() if p.requires_grad),
+            "lora": sum(p.numel() for n, p in named if "lora_" in n),
+            "action_rows": sum(p.numel() for n, p in named if "new_rows" in n),
+        }
 
     def export_extra(self) -> dict:
-        return {"kdisk_codebook": self.codebook.cpu().tolist(), "action_token_ids": list(self.action_ids),
-                "base_vocab": self.base_vocab}
+        return {
+            "kdisk_codebook": self.codebook.cpu().tolist(),
+            "action_token_ids": list(self.action_ids),
+            "base_vocab": self.base_vocab,
+        }

@@ -37,15 +37,31 @@ def tiny_config(params, tokenizer) -> Emu3Config:
     vocab = tokenizer.get_vocab()
     ch = params.vq_base_channels
     return Emu3Config(
-        vq_config=dict(codebook_size=params.vq_codebook_size, embed_dim=4, latent_channels=4, base_channels=ch,
-                       channel_multiplier=[1] * params.vq_levels, num_res_blocks=1, attn_resolutions=[],
-                       temporal_downsample_factor=1, hidden_size=ch, num_attention_heads=1),
-        text_config=dict(vocab_size=len(tokenizer), hidden_size=params.hidden_size,
-                         intermediate_size=params.intermediate_size, num_hidden_layers=params.num_layers,
-                         num_attention_heads=params.num_heads, num_key_value_heads=params.num_heads,
-                         max_position_embeddings=4096, pad_token_id=tokenizer.pad_token_id,
-                         bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id,
-                         attention_dropout=0.0),
+        vq_config=dict(
+            codebook_size=params.vq_codebook_size,
+            embed_dim=4,
+            latent_channels=4,
+            base_channels=ch,
+            channel_multiplier=[1] * params.vq_levels,
+            num_res_blocks=1,
+            attn_resolutions=[],
+            temporal_downsample_factor=1,
+            hidden_size=ch,
+            num_attention_heads=1,
+        ),
+        text_config=dict(
+            vocab_size=len(tokenizer),
+            hidden_size=params.hidden_size,
+            intermediate_size=params.intermediate_size,
+            num_hidden_layers=params.num_layers,
+            num_attention_heads=params.num_heads,
+            num_key_value_heads=params.num_heads,
+            max_position_embeddings=4096,
+            pad_token_id=tokenizer.pad_token_id,
+            bos_token_id=tokenizer.bos_token_id,
+            eos_token_id=tokenizer.eos_token_id,
+            attention_dropout=0.0,
+        ),
         vocabulary_map=vocab,
     )
 
@@ -62,11 +78,19 @@ def build_tiny(params, texts: list[str], pixels: torch.Tensor | None, log=print)
     torch.manual_seed(params.seed)
     model = Emu3ForConditionalGeneration(tiny_config(params, tokenizer))
     if pixels is not None and params.vq_pretrain_steps:
-        stats = pretrain_image_tokenizer(model.model.vqmodel, pixels, params.vq_pretrain_steps,
-                                         params.vq_pretrain_batch, params.vq_pretrain_lr, params.seed,
-                                         params.vq_rare_power)
-        log(f"finetune: image tokenizer pretrained {params.vq_pretrain_steps} steps in {stats['seconds']:.0f} s: "
-            f"recon MSE {stats['recon_first']:.3f} -> {stats['recon_last']:.3f}, codes used {stats['codes_used']}")
+        stats = pretrain_image_tokenizer(
+            model.model.vqmodel,
+            pixels,
+            params.vq_pretrain_steps,
+            params.vq_pretrain_batch,
+            params.vq_pretrain_lr,
+            params.seed,
+            params.vq_rare_power,
+        )
+        log(
+            f"finetune: image tokenizer pretrained {params.vq_pretrain_steps} steps in {stats['seconds']:.0f} s: "
+            f"recon MSE {stats['recon_first']:.3f} -> {stats['recon_last']:.3f}, codes used {stats['codes_used']}"
+        )
         model.lapla_vq_stats = stats
     model.eval()
     return model, tokenizer
@@ -103,8 +127,9 @@ def rarity_weights(x: torch.Tensor, power: float) -> torch.Tensor:
     return (w / w.mean())[:, None]
 
 
-def pretrain_image_tokenizer(vq, pixels: torch.Tensor, steps: int, batch: int, lr: float, seed: int,
-                             rare_power: float = 0.0) -> dict:
+def pretrain_image_tokenizer(
+    vq, pixels: torch.Tensor, steps: int, batch: int, lr: float, seed: int, rare_power: float = 0.0
+) -> dict:
     """A few hundred reconstruction steps (MSE weighted by :func:`rarity_weights` + VQ losses,
     straight-through codes, codebook initialised from encoder outputs and dead codes revived every
     25 steps)."""
@@ -139,8 +164,13 @@ def pretrain_image_tokenizer(vq, pixels: torch.Tensor, steps: int, batch: int, l
     vq.eval()
     with torch.no_grad():
         _, _, idx, _ = _vq_forward(vq, pixels[: min(len(pixels), 256)])
-    return {"recon_first": first, "recon_last": last, "codes_used": int(idx.unique().numel()),
-            "seconds": time.perf_counter() - start, "steps": steps}
+    return {
+        "recon_first": first,
+        "recon_last": last,
+        "codes_used": int(idx.unique().numel()),
+        "seconds": time.perf_counter() - start,
+        "steps": steps,
+    }
 
 
 def save_backbone(model, tokenizer, directory: str | Path, spec: dict) -> None:

@@ -28,8 +28,17 @@ def build_model(params, layout, backbone, tok, prior, n_visual: int, codebook: n
     if params.variant == "ar_tokens":
         from lapla.vla.ar_tokens import ARTokensModel
 
-        return ARTokensModel(backbone, tok, prior, params, layout.future_steps, layout.history_steps, n_visual,
-                             layout.dt, codebook=codebook)
+        return ARTokensModel(
+            backbone,
+            tok,
+            prior,
+            params,
+            layout.future_steps,
+            layout.history_steps,
+            n_visual,
+            layout.dt,
+            codebook=codebook,
+        )
     from lapla.vla.model import LaPlaModel
 
     return LaPlaModel(backbone, tok, prior, params, layout.future_steps, layout.history_steps, n_visual, layout.dt)

@@ -18,11 +18,22 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from lapla.data.route import ROUTE_POINTS
 from lapla.data.shards import iter_frames
-from lapla.vla.backbone import frame_images, to_pixels, visual_token_ids
+from lapla.vla.backbone import frame_images, visual_token_ids
 from lapla.vla.sequence import IGNORE, history_features, vqa_tokens
 
-COLUMNS = ["sample_id", "images", "ego_history", "history_valid", "ego_future", "future_valid", "command", "vqa",
-           "speed", "route", "route_valid"]
+COLUMNS = [
+    "sample_id",
+    "images",
+    "ego_history",
+    "history_valid",
+    "ego_future",
+    "future_valid",
+    "command",
+    "vqa",
+    "speed",
+    "route",
+    "route_valid",
+]
 
 
 @dataclass
@@ -51,8 +62,15 @@ def read_rows(root: str, split: str, limit: int = 0) -> list[dict]:
 
 
 @torch.no_grad()
-def encode_rows(rows: list[dict], backbone, image_size: int, history_steps: int, future_steps: int,
-                blank: bool = False, chunk: int = 16) -> Encoded:
+def encode_rows(
+    rows: list[dict],
+    backbone,
+    image_size: int,
+    history_steps: int,
+    future_steps: int,
+    blank: bool = False,
+    chunk: int = 16,
+) -> Encoded:
     vis = []
     for s in range(0, len(rows), chunk):
         part = rows[s : s + chunk]
@@ -62,14 +80,23 @@ def encode_rows(rows: list[dict], backbone, image_size: int, history_steps: int,
     return Encoded(
         sample_id=[r["sample_id"] for r in rows],
         visual_ids=torch.cat(vis) if vis else torch.zeros(0, 0, dtype=torch.long),
-        hist_feat=torch.from_numpy(np.stack([history_features(np.asarray(r["ego_history"], np.float32).reshape(p, 3),
-                                                              r["history_valid"]) for r in rows])),
+        hist_feat=torch.from_numpy(
+            np.stack(
+                [
+                    history_features(np.asarray(r["ego_history"], np.float32).reshape(p, 3), r["history_valid"])
+                    for r in rows
+                ]
+            )
+        ),
         future=torch.tensor(np.stack([np.asarray(r["ego_future"], np.float32).reshape(f, 3) for r in rows])),
         future_valid=torch.tensor(np.stack([np.asarray(r["future_valid"], bool) for r in rows])),
         command=torch.tensor([int(r["command"]) for r in rows], dtype=torch.long),
         vqa=[[(qa["question"], qa["answer"]) for qa in r["vqa"]] for r in rows],
-        route=torch.tensor(np.stack([np.asarray(r["route"], np.float32).reshape(ROUTE_POINTS, 2) for r in rows])
-                           if rows else np.zeros((0, ROUTE_POINTS, 2), np.float32)),
+        route=torch.tensor(
+            np.stack([np.asarray(r["route"], np.float32).reshape(ROUTE_POINTS, 2) for r in rows])
+            if rows
+            else np.zeros((0, ROUTE_POINTS, 2), np.float32)
+        ),
         route_valid=torch.tensor([bool(r["route_valid"]) for r in rows], dtype=torch.bool),
     )
 
@@ -95,8 +122,11 @@ class EpochSampler(Sampler):
         return self.n // self.world if self.even else len(range(self.rank, self.n, self.world))
 
     def __iter__(self):
-        order = (torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed * 100_003 + self.epoch))
-                 if self.shuffle else torch.arange(self.n))
+        order = (
+            torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed * 100_003 + self.epoch))
+            if self.shuffle
+            else torch.arange(self.n)
+        )
         keys = self.epoch * self.n + order
         if self.world > 1:
             if self.even:
@@ -117,9 +147,16 @@ class VLADataset(Dataset):
         n = len(self.enc)
         epoch, i = divmod(int(key), n)
         e = self.enc
-        item = {"visual_ids": e.visual_ids[i], "hist_feat": e.hist_feat[i], "future": e.future[i],
-                "future_valid": e.future_valid[i], "command": e.command[i], "route": e.route[i],
-                "route_valid": e.route_valid[i], "index": i}
+        item = {
+            "visual_ids": e.visual_ids[i],
+            "hist_feat": e.hist_feat[i],
+            "future": e.future[i],
+            "future_valid": e.future_valid[i],
+            "command": e.command[i],
+            "route": e.route[i],
+            "route_valid": e.route_valid[i],
+            "index": i,
+        }
         if self.with_vqa:
             pairs = e.vqa[i]
             rng = np.random.default_rng([self.seed, epoch, i])
@@ -131,9 +168,10 @@ class VLADataset(Dataset):
 
 def make_collate(pad_id: int):
     def collate(items: list[dict]) -> dict:
-        out = {k: torch.stack([it[k] for it in items]) for k in ("visual_ids", "hist_feat", "future",
-                                                                   "future_valid", "command", "route",
-                                                                   "route_valid")}
+        out = {
+            k: torch.stack([it[k] for it in items])
+            for k in ("visual_ids", "hist_feat", "future", "future_valid", "command", "route", "route_valid")
+        }
         out["index"] = torch.tensor([it["index"] for it in items])
         if "vqa_ids" in items[0]:
             n = max(len(it["vqa_ids"]) for it in items)
@@ -170,14 +208,26 @@ class VLADataModule(L.LightningDataModule):
 
     def _loader(self, enc: Encoded, train: bool) -> DataLoader:
         t = self.params.train
-        ds = VLADataset(enc, self.tok, self.seed, self.params.vqa_pairs, self.params.vqa_max_tokens,
-                        with_vqa=train and self.params.uses_vqa)
+        ds = VLADataset(
+            enc,
+            self.tok,
+            self.seed,
+            self.params.vqa_pairs,
+            self.params.vqa_max_tokens,
+            with_vqa=train and self.params.uses_vqa,
+        )
         workers = t.num_workers
         sampler = EpochSampler(len(ds), self.seed, shuffle=train, rank=self.rank, world=self.world, even=train)
-        return DataLoader(ds, batch_size=t.batch_size, sampler=sampler,
-                          drop_last=train and len(ds) >= t.batch_size, num_workers=workers,
-                          persistent_workers=False, collate_fn=make_collate(self.tok.pad_token_id),
-                          worker_init_fn=_seed_worker if workers else None)
+        return DataLoader(
+            ds,
+            batch_size=t.batch_size,
+            sampler=sampler,
+            drop_last=train and len(ds) >= t.batch_size,
+            num_workers=workers,
+            persistent_workers=False,
+            collate_fn=make_collate(self.tok.pad_token_id),
+            worker_init_fn=_seed_worker if workers else None,
+        )
 
     def train_dataloader(self):
         return self._loader(self.train_enc, True)

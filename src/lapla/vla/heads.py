@@ -75,8 +75,9 @@ def bon_loss(candidates: torch.Tensor, target: torch.Tensor, valid: torch.Tensor
     """L_plan = min_n mean_t SmoothL1_beta(p^(n)_t, p_t) over valid future steps.
 
     candidates (B, N, T, >=2), target (B, T, >=2), valid (B, T) bool. Returns (loss, best index (B,))."""
-    err = F.smooth_l1_loss(candidates[..., :2], target[:, None, :, :2].expand_as(candidates[..., :2]),
-                           beta=beta, reduction="none").mean(-1)  # B N T
+    err = F.smooth_l1_loss(
+        candidates[..., :2], target[:, None, :, :2].expand_as(candidates[..., :2]), beta=beta, reduction="none"
+    ).mean(-1)  # B N T
     w = valid[:, None, :].float()
     per = (err * w).sum(-1) / w.sum(-1).clamp(min=1)  # B N
     best, idx = per.min(dim=1)

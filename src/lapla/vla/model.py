@@ -39,14 +39,20 @@ def adapt_backbone(backbone, params):
         for p in [*backbone.model.text_model.parameters(), *backbone.lm_head.parameters()]:
             p.requires_grad_(True)
         return backbone
-    lora = LoraConfig(r=params.lora.r, lora_alpha=params.lora.alpha, lora_dropout=params.lora.dropout,
-                      target_modules=params.lora.target_modules, bias="none")
+    lora = LoraConfig(
+        r=params.lora.r,
+        lora_alpha=params.lora.alpha,
+        lora_dropout=params.lora.dropout,
+        target_modules=params.lora.target_modules,
+        bias="none",
+    )
     return inject_adapter_in_model(lora, backbone)
 
 
 class LaPlaModel(nn.Module):
-    def __init__(self, backbone, tokenizer, prior, params, future_steps: int, history_steps: int, n_visual: int,
-                 dt: float):
+    def __init__(
+        self, backbone, tokenizer, prior, params, future_steps: int, history_steps: int, n_visual: int, dt: float
+    ):
         super().__init__()
         self.params, self.variant = params, params.variant
         self.T, self.P = future_steps, history_steps
@@ -67,8 +73,9 @@ class LaPlaModel(nn.Module):
         else:
             d_z = prior.config.latent_dim
             self.phi_fut = MLP(d, wide, d_z)
-            self.perturb = Perturbation(params.num_candidates, d_z, deterministic=params.num_candidates == 1,
-                                        seed=params.backbone.seed + 2)
+            self.perturb = Perturbation(
+                params.num_candidates, d_z, deterministic=params.num_candidates == 1, seed=params.backbone.seed + 2
+            )
             if params.num_candidates > 1:  # the selector: which candidate will be closest to GT
                 self.phi_score = MLP(d, wide, params.num_candidates)
             if self.variant == "M2":
@@ -77,8 +84,9 @@ class LaPlaModel(nn.Module):
                     p.requires_grad_(True)
         self.build_conditioning(tokenizer, params, d, n_visual, history_steps, future_steps, dt)
 
-    def build_conditioning(self, tokenizer, params, d: int, n_visual: int, history_steps: int, future_steps: int,
-                           dt: float) -> None:
+    def build_conditioning(
+        self, tokenizer, params, d: int, n_visual: int, history_steps: int, future_steps: int, dt: float
+    ) -> None:
         """The instruction table and (``vla.route_tokens`` > 0) phi_route; the sequence layout."""
         table, mask = instruction_table(tokenizer, params.instruction, future_steps * dt)
         self.register_buffer("instr_table", table, persistent=False)
@@ -86,8 +94,7 @@ class LaPlaModel(nn.Module):
         self.R = params.route_tokens
         if self.R:
             self.phi_route = MLP(2, d * params.hidden_mult, d)
-        self.seq = SequenceLayout(n_visual, history_steps, table.shape[1], future_steps, params.vqa_max_tokens,
-                                  self.R)
+        self.seq = SequenceLayout(n_visual, history_steps, table.shape[1], future_steps, params.vqa_max_tokens, self.R)
 
     # ------------------------------------------------------------------ pieces
     @property
@@ -140,8 +147,9 @@ class LaPlaModel(nn.Module):
         emb, mask = self.context(batch)
         b = emb.shape[0]
         q = self.queries[None].expand(b, -1, -1).to(emb.dtype)
-        return torch.cat([emb, q], dim=1), torch.cat([mask, torch.ones(b, self.T, dtype=mask.dtype, device=mask.device)],
-                                                    dim=1)
+        return torch.cat([emb, q], dim=1), torch.cat(
+            [mask, torch.ones(b, self.T, dtype=mask.dtype, device=mask.device)], dim=1
+        )
 
     # ------------------------------------------------------------------ forward
     def forward(self, batch: dict, with_vqa: bool = False) -> dict:
@@ -180,11 +188,15 @@ class LaPlaModel(nn.Module):
     def load_trainable(self, state: dict[str, torch.Tensor]) -> None:
         names = set(self.trainable_names())
         if set(state) != names:
-            raise ValueError(f"trained state does not fit the model: missing {sorted(names - set(state))[:5]}, "
-                             f"unexpected {sorted(set(state) - names)[:5]}")
+            raise ValueError(
+                f"trained state does not fit the model: missing {sorted(names - set(state))[:5]}, "
+                f"unexpected {sorted(set(state) - names)[:5]}"
+            )
         self.load_state_dict(state, strict=False)
 
     def parameter_counts(self) -> dict[str, int]:
-        return {"backbone": sum(p.numel() for n, p in self.emu.named_parameters() if "lora_" not in n),
-                "trainable": sum(p.numel() for p in self.parameters() if p.requires_grad),
-                "lora": sum(p.numel() for n, p in self.emu.named_parameters() if "lora_" in n)}
+        return {
+            "backbone": sum(p.numel() for n, p in self.emu.named_parameters() if "lora_" not in n),
+            "trainable": sum(p.numel() for p in self.parameters() if p.requires_grad),
+            "lora": sum(p.numel() for n, p in self.emu.named_parameters() if "lora_" in n),
+        }

@@ -39,9 +39,13 @@ def run_config(params, layout, seed: int, prior_sha256: str, dataset_digest: str
     vla = params.model_dump()
     for k in UNHASHED_TRAIN_KEYS:
         vla["train"].pop(k)
-    return {"vla": vla, "seed": seed, "prior_sha256": prior_sha256, "dataset_digest": dataset_digest,
-            "layout": {k: getattr(layout, k) for k in ("cameras", "history_frames", "history_steps",
-                                                        "future_steps", "dt")}}
+    return {
+        "vla": vla,
+        "seed": seed,
+        "prior_sha256": prior_sha256,
+        "dataset_digest": dataset_digest,
+        "layout": {k: getattr(layout, k) for k in ("cameras", "history_frames", "history_steps", "future_steps", "dt")},
+    }
 
 
 class VLAModule(L.LightningModule):
@@ -63,8 +67,9 @@ class VLAModule(L.LightningModule):
             res["loss_select"] = select_loss(out["scores"], best, batch["future_valid"])
             res["loss"] = res["loss"] + res["loss_select"]
         if "vqa_logits" in out:
-            vqa = F.cross_entropy(out["vqa_logits"].flatten(0, 1).float(), batch["vqa_labels"].flatten(),
-                                  ignore_index=-100)
+            vqa = F.cross_entropy(
+                out["vqa_logits"].flatten(0, 1).float(), batch["vqa_labels"].flatten(), ignore_index=-100
+            )
             res["loss_vqa"] = vqa
             res["loss"] = res["loss"] + self.params.vqa_weight * vqa
         return res
@@ -87,8 +92,16 @@ class VLAModule(L.LightningModule):
 
     def validation_step(self, batch, batch_idx):
         out = self.model(batch)
-        self._val.append(horizon_errors(out["candidates"], batch["future"], batch["future_valid"], self.dt,
-                                        self.params.select, out.get("scores")).detach())
+        self._val.append(
+            horizon_errors(
+                out["candidates"],
+                batch["future"],
+                batch["future_valid"],
+                self.dt,
+                self.params.select,
+                out.get("scores"),
+            ).detach()
+        )
 
     def on_validation_epoch_end(self):
         if not self._val:
@@ -164,8 +177,9 @@ class ARModule(VLAModule):
             keep = labels != IGNORE
             res["token_accuracy"] = (logits.argmax(-1)[keep] == labels[keep]).float().mean()
         if "vqa_logits" in out:
-            vqa = F.cross_entropy(out["vqa_logits"].flatten(0, 1).float(), batch["vqa_labels"].flatten(),
-                                  ignore_index=IGNORE)
+            vqa = F.cross_entropy(
+                out["vqa_logits"].flatten(0, 1).float(), batch["vqa_labels"].flatten(), ignore_index=IGNORE
+            )
             res["loss_vqa"] = vqa
             res["loss"] = ce + self.params.vqa_weight * vqa
         return res
@@ -225,8 +239,11 @@ def evaluate(model, loader, dt: float) -> tuple[dict, torch.Tensor]:
     for batch in loader:
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
         out = model(batch)
-        stats.append(horizon_errors(out["candidates"], batch["future"], batch["future_valid"],
-                                    dt, model.params.select, out.get("scores")).cpu())
+        stats.append(
+            horizon_errors(
+                out["candidates"], batch["future"], batch["future_valid"], dt, model.params.select, out.get("scores")
+            ).cpu()
+        )
         preds.append(select(out["candidates"], model.params.select, out.get("scores")).cpu())
     s = torch.cat(stats).sum(0)
     res = {f"l2_{h:g}s": float(s[0, k] / s[1, k]) for k, h in enumerate(HORIZONS) if s[1, k] > 0}
@@ -252,7 +269,8 @@ def strategy_for(params, accelerator: str = "cpu"):
         if params.zero_stage == 3 and devices * nodes > 1:
             raise NotImplementedError(
                 f"vla.zero_stage = 3 on {devices * nodes} processes: the planner export needs the full model on "
-                "rank 0 and ZeRO-3 leaves it partitioned; use vla.zero_stage = 2 (see docs/memory-plan.md)")
+                "rank 0 and ZeRO-3 leaves it partitioned; use vla.zero_stage = 2 (see docs/memory-plan.md)"
+            )
         if accelerator == "cuda":
             os.environ.setdefault("DS_ACCELERATOR", "cuda")  # DeepSpeed's auto-detection tries NPU first
             from lightning.pytorch.strategies import DeepSpeedStrategy
@@ -307,8 +325,10 @@ def prepare_checkpoints(directory: str | Path, expected_hash: str, log=print, no
             rejected = last.with_name(f"{LAST}.rejected")
             os.replace(last, rejected)
             last.with_suffix(".json").unlink(missing_ok=True)
-            log(f"finetune: {last} is not a loadable weights-only checkpoint ({type(e).__name__}): set aside as "
-                f"{rejected.name}, starting fresh")
+            log(
+                f"finetune: {last} is not a loadable weights-only checkpoint ({type(e).__name__}): set aside as "
+                f"{rejected.name}, starting fresh"
+            )
             if notes is not None:
                 notes["checkpoint_rejected"] = str(rejected)
             return None
@@ -324,17 +344,21 @@ def prepare_checkpoints(directory: str | Path, expected_hash: str, log=print, no
 def backbone_spec(params, dataset_digest: str) -> dict:
     if params.backbone.path:
         return {"kind": "checkpoint", "path": params.backbone.path}
-    return {"kind": "tiny", "params": params.backbone.model_dump(), "dataset_digest": dataset_digest,
-            "weights": "saved (the image tokenizer is pretrained on the dataset)"}
+    return {
+        "kind": "tiny",
+        "params": params.backbone.model_dump(),
+        "dataset_digest": dataset_digest,
+        "weights": "saved (the image tokenizer is pretrained on the dataset)",
+    }
 
 
-def prepare_backbone(params, data_root: str, history_steps: int, future_steps: int, dt: float,
-                     dataset_digest: str, log=print):
+def prepare_backbone(
+    params, data_root: str, history_steps: int, future_steps: int, dt: float, dataset_digest: str, log=print
+):
     """(backbone, tokenizer, directory): the tiny one built once per spec and saved under
     ``<checkpoints>/backbone``, or the local checkpoint; both loaded by ``load_backbone``."""
     from lapla.io import atomic_directory
-    from lapla.vla.backbone import SPEC, build_tiny, load_backbone, save_backbone
-    from lapla.vla.backbone import frame_images
+    from lapla.vla.backbone import SPEC, build_tiny, frame_images, load_backbone, save_backbone
     from lapla.vla.data import read_rows
     from lapla.vla.sequence import COMMAND_TEXT, instruction_text
 
@@ -348,21 +372,33 @@ def prepare_backbone(params, data_root: str, history_steps: int, future_steps: i
     if not (saved.is_file() and json.loads(saved.read_text()).get("hash") == spec["hash"]):
         rows = read_rows(data_root, "train", params.train.max_train_frames)
         texts = [instruction_text(params.instruction, c, future_steps * dt) for c in range(len(COMMAND_TEXT))]
-        texts += [f" Question: {q} Answer: {a}" for r in rows for q, a in ((x["question"], x["answer"])
-                                                                             for x in r["vqa"])]
+        texts += [
+            f" Question: {q} Answer: {a}" for r in rows for q, a in ((x["question"], x["answer"]) for x in r["vqa"])
+        ]
         n = max(1, len(rows) // 128)
         pixels = torch.cat([frame_images(r["images"], params.backbone.image_size) for r in rows[::n]])
         model, tok = build_tiny(params.backbone, texts, pixels, log=log)
         stats = getattr(model, "lapla_vq_stats", None)  # what the tokenizer learned, not how long it took:
-        spec["vq_pretrain"] = stats and {k: v for k, v in stats.items() if k != "seconds"}  # the same run, the same bytes
+        spec["vq_pretrain"] = stats and {
+            k: v for k, v in stats.items() if k != "seconds"
+        }  # the same run, the same bytes
         with atomic_directory(directory) as tmp:
             save_backbone(model, tok, tmp, spec)
     model, tok = load_backbone(directory)
     return model, tok, directory, json.loads(saved.read_text())
 
 
-def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(), log=print,
-            max_steps: int | None = None, accelerator: str = "cpu") -> dict:
+def fit_vla(
+    params,
+    layout,
+    prior_path: str,
+    seed: int,
+    logger=None,
+    callbacks=(),
+    log=print,
+    max_steps: int | None = None,
+    accelerator: str = "cpu",
+) -> dict:
     """Train (or resume) and return everything export and reporting need.
 
     ``accelerator``: cpu | cuda | npu. Launched externally (torchrun, DeepSpeed's launcher, SLURM;
@@ -388,15 +424,18 @@ def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(
     ckpt_dir = Path(params.checkpoints)
     notes: dict = {}
     if grouped:  # rank 0 decides (and clears another config's checkpoints), the others follow
-        resume = broadcast_object(prepare_checkpoints(ckpt_dir, chash, log=log, notes=notes) if is_rank_zero() else None)
+        resume = broadcast_object(
+            prepare_checkpoints(ckpt_dir, chash, log=log, notes=notes) if is_rank_zero() else None
+        )
     else:
         resume = prepare_checkpoints(ckpt_dir, chash, log=log, notes=notes)
     if resume is None:
         log(f"finetune: training from scratch (config {chash})")
     t0 = time.perf_counter()
     with rank_zero_first():  # rank 0 builds and saves the tiny backbone, the others then load it
-        backbone, tok, bdir, bspec = prepare_backbone(params, params.data, layout.history_steps,
-                                                      layout.future_steps, layout.dt, digest, log=log)
+        backbone, tok, bdir, bspec = prepare_backbone(
+            params, params.data, layout.history_steps, layout.future_steps, layout.dt, digest, log=log
+        )
     t_backbone = time.perf_counter() - t0
     args = (backbone, params.backbone.image_size, layout.history_steps, layout.future_steps)
     train_rows = read_rows(params.data, "train", params.train.max_train_frames)
@@ -406,14 +445,19 @@ def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(
     if params.variant == "ar_tokens":  # the action vocabulary: K-Disk on the train split's local motions
         from lapla.vla.ar_tokens import fit_train_codebook, vocabulary_ade
 
-        codebook = fit_train_codebook(train_enc, params.kdisk_size, seed, params.kdisk_corpus,
-                                      str(Path(params.data) / "trajectories"), layout)
-        log(f"finetune: ar_tokens vocabulary: {len(codebook)} K-Disk tokens fitted on the {params.kdisk_corpus} "
-            f"corpus; reconstruction ADE on val {vocabulary_ade(codebook, val_enc):.3f} m")
+        codebook = fit_train_codebook(
+            train_enc, params.kdisk_size, seed, params.kdisk_corpus, str(Path(params.data) / "trajectories"), layout
+        )
+        log(
+            f"finetune: ar_tokens vocabulary: {len(codebook)} K-Disk tokens fitted on the {params.kdisk_corpus} "
+            f"corpus; reconstruction ADE on val {vocabulary_ade(codebook, val_enc):.3f} m"
+        )
     model, module = build_module(params, layout, backbone, tok, prior, train_enc.visual_ids.shape[1], seed, config)
     counts = model.parameter_counts()
-    log(f"finetune: {params.variant}: backbone {counts['backbone']:,} parameters (tune: {params.tune}), trainable "
-        f"{counts['trainable']:,} (LoRA {counts['lora']:,}); sequence {model.seq.to_dict()}")
+    log(
+        f"finetune: {params.variant}: backbone {counts['backbone']:,} parameters (tune: {params.tune}), trainable "
+        f"{counts['trainable']:,} (LoRA {counts['lora']:,}); sequence {model.seq.to_dict()}"
+    )
     dm = VLADataModule(train_enc, val_enc, tok, params, seed)
     ckpt = LastCheckpoint(ckpt_dir / LAST)
     precision, plugins = params.train.precision, []
@@ -422,26 +466,55 @@ def fit_vla(params, layout, prior_path: str, seed: int, logger=None, callbacks=(
 
         callbacks = [*callbacks, NPUMemoryMonitor()]
         precision, plugins = mixed_precision_plugins(precision, strategy)
-    trainer = L.Trainer(max_steps=max_steps or params.train.steps, accelerator=trainer_accelerator(accelerator),
-                        devices=devices, num_nodes=num_nodes, precision=precision, plugins=plugins or None,
-                        strategy=strategy, logger=logger or False, callbacks=[ckpt, *callbacks],
-                        deterministic=params.train.deterministic, check_val_every_n_epoch=params.train.val_every_epochs,
-                        num_sanity_val_steps=0, enable_model_summary=False, enable_progress_bar=False,
-                        log_every_n_steps=5, default_root_dir=str(ckpt_dir), enable_checkpointing=False,
-                        use_distributed_sampler=False)  # VLADataModule shards the epoch (EpochSampler)
+    trainer = L.Trainer(
+        max_steps=max_steps or params.train.steps,
+        accelerator=trainer_accelerator(accelerator),
+        devices=devices,
+        num_nodes=num_nodes,
+        precision=precision,
+        plugins=plugins or None,
+        strategy=strategy,
+        logger=logger or False,
+        callbacks=[ckpt, *callbacks],
+        deterministic=params.train.deterministic,
+        check_val_every_n_epoch=params.train.val_every_epochs,
+        num_sanity_val_steps=0,
+        enable_model_summary=False,
+        enable_progress_bar=False,
+        log_every_n_steps=5,
+        default_root_dir=str(ckpt_dir),
+        enable_checkpointing=False,
+        use_distributed_sampler=False,
+    )  # VLADataModule shards the epoch (EpochSampler)
     t1 = time.perf_counter()
     trainer.fit(module, datamodule=dm, ckpt_path=str(resume) if resume else None)
     train_seconds = time.perf_counter() - t1
     ckpt.save(trainer)
     if params.train.precision != "32-true":  # evaluation and export after training run in float32
         model.float()
-    return {"model": model, "module": module, "tokenizer": tok, "backbone_dir": bdir, "backbone_spec": bspec,
-            "prior_path": prior_path, "prior": prior, "config": config, "config_hash": chash,
-            "train_enc": train_enc, "val_enc": val_enc, "val_rows": val_rows, "datamodule": dm, "counts": counts,
-            "train_seconds": train_seconds, "backbone_seconds": t_backbone, "resumed": resume is not None,
-            "checkpoint_rejected": notes.get("checkpoint_rejected", ""),
-            "global_step": trainer.global_step, "world_size": trainer.world_size,
-            "callback_metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
+    return {
+        "model": model,
+        "module": module,
+        "tokenizer": tok,
+        "backbone_dir": bdir,
+        "backbone_spec": bspec,
+        "prior_path": prior_path,
+        "prior": prior,
+        "config": config,
+        "config_hash": chash,
+        "train_enc": train_enc,
+        "val_enc": val_enc,
+        "val_rows": val_rows,
+        "datamodule": dm,
+        "counts": counts,
+        "train_seconds": train_seconds,
+        "backbone_seconds": t_backbone,
+        "resumed": resume is not None,
+        "checkpoint_rejected": notes.get("checkpoint_rejected", ""),
+        "global_step": trainer.global_step,
+        "world_size": trainer.world_size,
+        "callback_metrics": {k: float(v) for k, v in trainer.callback_metrics.items()},
+    }
 
 
 def _quiet(*_args, **_kwargs) -> None:
@@ -465,8 +538,9 @@ def camera_check(result: dict, params, layout) -> dict:
 
     dm, model = result["datamodule"], result["model"]
     res, pred = evaluate(model, dm.val_dataloader(), layout.dt)
-    blank = encode_rows(result["val_rows"], model.emu, params.backbone.image_size, layout.history_steps,
-                        layout.future_steps, blank=True)
+    blank = encode_rows(
+        result["val_rows"], model.emu, params.backbone.image_size, layout.history_steps, layout.future_steps, blank=True
+    )
     dm_blank = type(dm)(dm.train_enc, blank, dm.tok, params, dm.seed)
     res_b, pred_b = evaluate(model, dm_blank.val_dataloader(), layout.dt)
     out = {f"val/{k}": v for k, v in res.items()}

@@ -70,10 +70,18 @@ def export_planner(result: dict, params, layout, directory: str | Path, metrics:
         if spec.get("kind") == "tiny":
             shutil.copytree(result["backbone_dir"], tmp / "backbone")
         shutil.copytree(resolve(result["prior_path"]), tmp / "prior")
-        config = {"vla": params.model_dump(), "layout": json.loads(layout.to_json()), "sequence": model.seq.to_dict(),
-                  "n_visual": model.seq.n_visual, "config_hash": result["config_hash"],
-                  "prior_sha256": result["prior"].artifact_sha256, "backbone": spec, "metrics": artifact_metrics(metrics),
-                  "parameters": result["counts"], "extra": getattr(model, "export_extra", lambda: {})()}
+        config = {
+            "vla": params.model_dump(),
+            "layout": json.loads(layout.to_json()),
+            "sequence": model.seq.to_dict(),
+            "n_visual": model.seq.n_visual,
+            "config_hash": result["config_hash"],
+            "prior_sha256": result["prior"].artifact_sha256,
+            "backbone": spec,
+            "metrics": artifact_metrics(metrics),
+            "parameters": result["counts"],
+            "extra": getattr(model, "export_extra", lambda: {})(),
+        }
         (tmp / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True, default=str))
     return config
 
@@ -120,7 +128,9 @@ class VisualTokenCache:
         if isinstance(image, (bytes, bytearray, memoryview)):
             return b"b" + hashlib.blake2b(bytes(image), digest_size=16).digest()
         arr = np.ascontiguousarray(image)
-        return b"a" + hashlib.blake2b(repr((arr.shape, arr.dtype.str)).encode() + arr.tobytes(), digest_size=16).digest()
+        return (
+            b"a" + hashlib.blake2b(repr((arr.shape, arr.dtype.str)).encode() + arr.tobytes(), digest_size=16).digest()
+        )
 
     def ids(self, images: list, encode) -> torch.Tensor:
         """(M, n) ids of ``images``; ``encode(list of images) -> (M', n)`` runs on the new ones."""
@@ -165,7 +175,9 @@ class Planner:
         backbone, tok = load_backbone(bdir)
         prior = load_frozen(path / "prior")
         if prior.artifact_sha256 != config["prior_sha256"]:
-            raise ValueError(f"{path}/prior: sha256 {prior.artifact_sha256} is not the planner's {config['prior_sha256']}")
+            raise ValueError(
+                f"{path}/prior: sha256 {prior.artifact_sha256} is not the planner's {config['prior_sha256']}"
+            )
         codebook = None
         if params.variant == "ar_tokens":
             codebook = np.asarray(config["extra"]["kdisk_codebook"], np.float32)
@@ -185,8 +197,10 @@ class Planner:
         images = observation["images"]
         want = (lay.history_frames + 1) * len(lay.cameras)
         if len(images) != want:
-            raise ValueError(f"observation has {len(images)} images, the planner needs {want} "
-                             f"({lay.history_frames + 1} frames x {len(lay.cameras)} cameras, time-major)")
+            raise ValueError(
+                f"observation has {len(images)} images, the planner needs {want} "
+                f"({lay.history_frames + 1} frames x {len(lay.cameras)} cameras, time-major)"
+            )
         hist = np.asarray(observation["ego_history"], np.float32).reshape(lay.history_steps + 1, 3)
         valid = np.asarray(observation.get("history_valid", np.ones(len(hist), bool)), bool)
         cmd = observation["command"]
@@ -198,11 +212,18 @@ class Planner:
             ids = self.tokens.ids(list(images), lambda new: visual_token_ids(self.backbone, frame_images(new, size)))
         route = observation.get("route")
         route_valid = route is not None and bool(observation.get("route_valid", True))
-        route = np.asarray(route, np.float32).reshape(ROUTE_POINTS, 2) if route_valid else np.zeros((ROUTE_POINTS, 2),
-                                                                                                    np.float32)
-        return {"visual_ids": ids.view(1, -1), "hist_feat": torch.from_numpy(history_features(hist, valid))[None],
-                "command": torch.tensor([cmd]), "route": torch.from_numpy(route)[None],
-                "route_valid": torch.tensor([route_valid])}
+        route = (
+            np.asarray(route, np.float32).reshape(ROUTE_POINTS, 2)
+            if route_valid
+            else np.zeros((ROUTE_POINTS, 2), np.float32)
+        )
+        return {
+            "visual_ids": ids.view(1, -1),
+            "hist_feat": torch.from_numpy(history_features(hist, valid))[None],
+            "command": torch.tensor([cmd]),
+            "route": torch.from_numpy(route)[None],
+            "route_valid": torch.tensor([route_valid]),
+        }
 
     @torch.no_grad()
     def plan(self, observation: dict, blank: bool = False) -> dict:
@@ -219,5 +240,7 @@ class Planner:
 
         out = self.model(self.batch(observation, blank))
         cands = out["candidates"]
-        return {"candidates": cands[0].numpy().astype(np.float32),
-                "plan": select(cands, self.params.select, out.get("scores"))[0].numpy().astype(np.float32)}
+        return {
+            "candidates": cands[0].numpy().astype(np.float32),
+            "plan": select(cands, self.params.select, out.get("scores"))[0].numpy().astype(np.float32),
+        }

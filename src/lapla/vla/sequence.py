@@ -69,8 +69,10 @@ def instruction_text(template: str, command: int, seconds: float) -> str:
 
 def instruction_table(tokenizer, template: str, seconds: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Token ids (3, L_N) and mask of the instruction of each command, right-padded."""
-    ids = [tokenizer(instruction_text(template, c, seconds), add_special_tokens=False)["input_ids"]
-           for c in range(len(COMMANDS))]
+    ids = [
+        tokenizer(instruction_text(template, c, seconds), add_special_tokens=False)["input_ids"]
+        for c in range(len(COMMANDS))
+    ]
     n = max(map(len, ids))
     table = torch.full((len(ids), n), tokenizer.pad_token_id, dtype=torch.long)
     mask = torch.zeros((len(ids), n), dtype=torch.long)

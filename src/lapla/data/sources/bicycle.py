@@ -23,8 +23,15 @@ import numpy as np
 KINDS = ("straight", "turn", "lane_change", "stop", "spiral", "random")
 
 
-def rollout(speed0: float, steer: np.ndarray, accel: np.ndarray, dt: float, wheelbase: float,
-            max_speed: float, substeps: int = 5) -> np.ndarray:
+def rollout(
+    speed0: float,
+    steer: np.ndarray,
+    accel: np.ndarray,
+    dt: float,
+    wheelbase: float,
+    max_speed: float,
+    substeps: int = 5,
+) -> np.ndarray:
     """Integrate the model from the origin heading +x; returns (len(steer) + 1, 3) poses."""
     x = y = theta = 0.0
     v = float(speed0)
@@ -45,8 +52,15 @@ def _smooth(noise: np.ndarray, width: int) -> np.ndarray:
     return np.convolve(noise, kernel, mode="same")
 
 
-def profile(kind: str, n: int, rng: np.random.Generator, max_steer: float, max_accel: float,
-            speed0: float = 0.0, dt: float = 0.5):
+def profile(
+    kind: str,
+    n: int,
+    rng: np.random.Generator,
+    max_steer: float,
+    max_accel: float,
+    speed0: float = 0.0,
+    dt: float = 0.5,
+):
     """Steering (rad) and acceleration (m/s^2) sequences of length n for one manoeuvre kind
     starting at ``speed0`` m/s, one value per ``dt`` seconds."""
     duration = n * dt
@@ -61,9 +75,13 @@ def profile(kind: str, n: int, rng: np.random.Generator, max_steer: float, max_a
         accel = -np.abs(accel) * 0.5
     elif kind == "lane_change":
         centre, width = rng.uniform(0.3, 0.7), rng.uniform(0.05, 0.12)
-        steer = side * rng.uniform(0.03, 0.1) * (
-            np.exp(-0.5 * ((t - centre + width) / (width / 2)) ** 2)
-            - np.exp(-0.5 * ((t - centre - width) / (width / 2)) ** 2)
+        steer = (
+            side
+            * rng.uniform(0.03, 0.1)
+            * (
+                np.exp(-0.5 * ((t - centre + width) / (width / 2)) ** 2)
+                - np.exp(-0.5 * ((t - centre - width) / (width / 2)) ** 2)
+            )
         )
     elif kind == "stop":
         # brake hard enough to stand still with time to spare, then stay stopped
@@ -84,9 +102,17 @@ def profile(kind: str, n: int, rng: np.random.Generator, max_steer: float, max_a
     return np.clip(steer, -max_steer, max_steer), accel
 
 
-def iter_trajectories(count: int, steps: int, dt: float, seed: int, wheelbase: float = 2.8,
-                      max_speed: float = 20.0, max_accel: float = 3.0, max_steer_deg: float = 30.0,
-                      val_share: float = 0.1):
+def iter_trajectories(
+    count: int,
+    steps: int,
+    dt: float,
+    seed: int,
+    wheelbase: float = 2.8,
+    max_speed: float = 20.0,
+    max_accel: float = 3.0,
+    max_steer_deg: float = 30.0,
+    val_share: float = 0.1,
+):
     """Yield ``count`` rows for ``TRAJECTORY_SCHEMA``; the same seed gives the same corpus."""
     rng = np.random.default_rng(seed)
     max_steer = np.deg2rad(max_steer_deg)
@@ -105,8 +131,14 @@ def iter_trajectories(count: int, steps: int, dt: float, seed: int, wheelbase: f
         }
 
 
-def spiral_trajectory(steps: int = 40, dt: float = 0.5, speed: float = 8.0, wheelbase: float = 2.8,
-                      steer_start_deg: float = 2.0, steer_end_deg: float = 25.0) -> np.ndarray:
+def spiral_trajectory(
+    steps: int = 40,
+    dt: float = 0.5,
+    speed: float = 8.0,
+    wheelbase: float = 2.8,
+    steer_start_deg: float = 2.0,
+    steer_end_deg: float = 25.0,
+) -> np.ndarray:
     """The deterministic test spiral (the paper's reconstruction figure): constant speed, steering
     ramping linearly from ``steer_start_deg`` to ``steer_end_deg``."""
     steer = np.deg2rad(np.linspace(steer_start_deg, steer_end_deg, steps - 1))

@@ -136,8 +136,28 @@ class SteeringNoise:
 # T-junctions, roundabouts, ramps and merges, with the interesting block first (the ~20 s of a
 # scenario cover the first two or three blocks). With map_kinds: scenario_pool, the training and
 # validation maps are drawn from it too (map seed start_seed + i drives MAP_POOL[i mod 20]).
-MAP_POOL = ("CS", "CX", "XC", "XS", "TC", "TS", "OC", "OS", "CO", "SO", "XO", "OX", "CT", "rC", "yC", "SXC", "CCX",
-            "TX", "OT", "SC")
+MAP_POOL = (
+    "CS",
+    "CX",
+    "XC",
+    "XS",
+    "TC",
+    "TS",
+    "OC",
+    "OS",
+    "CO",
+    "SO",
+    "XO",
+    "OX",
+    "CT",
+    "rC",
+    "yC",
+    "SXC",
+    "CCX",
+    "TX",
+    "OT",
+    "SC",
+)
 
 
 def map_of(params, seed: int) -> int | str:
@@ -255,12 +275,16 @@ def run_episode(env, seed: int, params, rig: CameraRig, dt: float) -> tuple[list
         crashed |= bool(info["crash_vehicle"] or info["crash_object"] or info["crash_building"])
         if terminated or truncated:
             break
-    return keyframes, polygons, {"crashed": crashed, "arrived": bool(info.get("arrive_dest", False)),
-                                 "recovery": noise.on}
+    return (
+        keyframes,
+        polygons,
+        {"crashed": crashed, "arrived": bool(info.get("arrive_dest", False)), "recovery": noise.on},
+    )
 
 
-def frames_from_keyframes(keys: list[Keyframe], polygons, layout: Layout, scene_id: str, split: str,
-                          counts: collections.Counter) -> Iterator[Frame]:
+def frames_from_keyframes(
+    keys: list[Keyframe], polygons, layout: Layout, scene_id: str, split: str, counts: collections.Counter
+) -> Iterator[Frame]:
     """Cut frames from one episode's keyframes (see the module docstring)."""
     p, h, f = layout.history_steps, layout.history_frames, layout.future_steps
     g, res = layout.grid_size, layout.grid_resolution
@@ -277,7 +301,9 @@ def frames_from_keyframes(keys: list[Keyframe], polygons, layout: Layout, scene_
         ego = bev.to_ego_frame(poses, now.pose)
         agents = [_agents_in_ego_frame(keys[k + j].traffic, now.pose) for j in range(f + 1)]
         near = [poly for poly in polygons if np.min(np.hypot(*(poly - now.pose[:2]).T)) < 100.0]
-        drivable = bev.rasterize_polygons([bev.to_ego_frame(np.c_[poly, np.zeros(len(poly))], now.pose)[:, :2] for poly in near], g, res)
+        drivable = bev.rasterize_polygons(
+            [bev.to_ego_frame(np.c_[poly, np.zeros(len(poly))], now.pose)[:, :2] for poly in near], g, res
+        )
         speed_prev = keys[k - 1].speed
         images = [img for key in keys[k - h : k + 1] for img in key.images]
         yield Frame(
@@ -329,8 +355,14 @@ def _episode(job: tuple[int, str], params, layout: Layout, cameras: list[CameraS
     scene_id = f"map{seed}"
     if len(keys) < 2:
         return [], None, counts
-    trajectory = {"trajectory_id": f"metadrive/{scene_id}", "source": "metadrive", "split": split, "kind": "driving",
-                  "dt": float(layout.dt), "poses": np.stack([key.pose for key in keys]).astype(np.float32).tolist()}
+    trajectory = {
+        "trajectory_id": f"metadrive/{scene_id}",
+        "source": "metadrive",
+        "split": split,
+        "kind": "driving",
+        "dt": float(layout.dt),
+        "poses": np.stack([key.pose for key in keys]).astype(np.float32).tolist(),
+    }
     frames = list(frames_from_keyframes(keys, polygons, layout, scene_id, split, counts))
     return frames, trajectory, counts
 
@@ -345,8 +377,9 @@ def _close_env() -> None:
     _ENV = _RIG = None
 
 
-def collect(params, layout: Layout, cameras: list[CameraSpec], counts: collections.Counter,
-            trajectories: list[dict]) -> Iterator[Frame]:
+def collect(
+    params, layout: Layout, cameras: list[CameraSpec], counts: collections.Counter, trajectories: list[dict]
+) -> Iterator[Frame]:
     """Yield every frame of the train and val map seeds in map order; append each episode's ego
     trajectory (keyframe poses) to ``trajectories``; count drops in ``counts``. With
     ``params.workers > 1`` the maps run in that many processes (each with its own env), merged
