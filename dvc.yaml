@@ -271,6 +271,7 @@ stages:
       - src/lapla/config/extract.py
       - src/lapla/config/vla.py
       - src/lapla/vla
+      - src/lapla/prior/features.py
       - src/lapla/prior/frozen.py
       - src/lapla/prior/rvq_vae.py
       - src/lapla/prior/kdisk.py
@@ -318,6 +319,7 @@ stages:
       - src/lapla/closed_loop
       - src/lapla/serve
       - src/lapla/vla
+      - src/lapla/prior/features.py
       - src/lapla/eval/baseline_planner.py
       - src/lapla/eval/baselines.py
       - src/lapla/data/bev.py
@@ -356,6 +358,8 @@ stages:
       - src/lapla/serve
       - src/lapla/vla/heads.py
       - src/lapla/vla/planner.py
+      - src/lapla/vla/policies.py
+      - src/lapla/prior/features.py
       - src/lapla/eval/baseline_planner.py
       - src/lapla/data/bev.py
       - src/lapla/data/camera_rig.py
@@ -397,6 +401,7 @@ stages:
       - pipeline/register.py
       - src/lapla/tracking
       - src/lapla/vla/planner.py
+      - src/lapla/vla/policies.py
       - src/lapla/eval/open_loop.py
       - src/lapla/data/images.py
       - src/lapla/data/route.py

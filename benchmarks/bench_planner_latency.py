@@ -155,13 +155,16 @@ def make_model(params, layout, backbone, tok, prior_path: str):
     """The planner's model on a private copy of ``backbone`` (LoRA and action rows are injected in
     place), in eval mode."""
     from lapla.prior.frozen import load_frozen
-    from lapla.vla.ar_tokens import set_codebook
     from lapla.vla.module import build_module
+    from lapla.vla.policies import policy
 
-    if params.variant == "ar_tokens":
-        set_codebook(action_codebook(params.kdisk_size, layout.future_steps, layout.dt))
+    codebook = None
+    if policy(params.variant).action_vocabulary:
+        codebook = action_codebook(params.kdisk_size, layout.future_steps, layout.dt)
     bb, tk = copy.deepcopy(backbone), copy.deepcopy(tok)
-    model, _ = build_module(params, layout, bb, tk, load_frozen(prior_path), n_visual(params, layout), 0)
+    model, _ = build_module(
+        params, layout, bb, tk, load_frozen(prior_path), n_visual(params, layout), 0, codebook=codebook
+    )
     return model.eval()
 
 

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from lapla.config import sections_or_exit
+from lapla.vla.policies import policy
 
 
 def main() -> int:
@@ -38,7 +39,7 @@ def main() -> int:
             "by_command": result["by_command"],
             "rows": {},
         }
-        planner_row = f"LaPla {result['planner']['variant']} (N=1 plan)" if result["planner"] else None
+        planner_row = policy(result["planner"]["variant"]).open_loop_row() if result["planner"] else None
         for label, r in result["rows"]:
             metrics["rows"][label] = r
             key = re.sub(r"[^a-z0-9]+", "_", label.lower()).strip("_")  # "lapla_m3_n_1_plan_cameras_blanked"

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from lapla.config import ParamsError, load_section
+from lapla.vla.policies import policy
 
 
 def variant_params(params, variant: str | None):
@@ -110,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             "resumed": result["resumed"],
             "world_size": result["world_size"],
         }
-        if params.variant == "ar_tokens":  # what each candidate action vocabulary costs by itself
+        if policy(params.variant).action_vocabulary:  # what each candidate action vocabulary costs by itself
             from lapla.vla.ar_tokens import fit_vocabulary, vocabulary_ade
 
             for corpus in ("prior", "frames"):

@@ -18,8 +18,8 @@ from lapla.cli import main
 from lapla.config import validate_section
 from lapla.data.sources.bicycle import iter_trajectories
 from lapla.prior import train
-from lapla.prior.features import features_from_poses, windows_from_trajectory
-from lapla.prior.frozen import export_frozen, load_frozen, reconstruct_trajectories, save_prior
+from lapla.prior.features import features_from_poses, reconstruct_trajectories, windows_from_trajectory
+from lapla.prior.frozen import export_frozen, load_frozen, save_prior
 from lapla.prior.rvq_vae import ResidualVQVAE
 
 PRIOR = validate_section("prior", repo_params()["prior"])

@@ -88,14 +88,21 @@ def env(tmp_path_factory):
 
 def _fresh(env):
     """An untrained ar_tokens model + module on a freshly loaded backbone (the fixture's codebook)."""
-    from lapla.vla.ar_tokens import set_codebook
     from lapla.vla.backbone import load_backbone
     from lapla.vla.module import build_module
 
     result = env["result"]
-    set_codebook(result["model"].codebook.numpy())
     backbone, tok = load_backbone(result["backbone_dir"])
-    return build_module(env["params"], env["layout"], backbone, tok, result["prior"], result["model"].seq.n_visual, 0)
+    return build_module(
+        env["params"],
+        env["layout"],
+        backbone,
+        tok,
+        result["prior"],
+        result["model"].seq.n_visual,
+        0,
+        codebook=result["model"].codebook.numpy(),
+    )
 
 
 def test_fit_trains_the_action_vocabulary(env):

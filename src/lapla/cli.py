@@ -107,7 +107,8 @@ def _prior_reconstruct(args) -> int:
     import torch
 
     from lapla.io import atomic_file
-    from lapla.prior.frozen import PriorArtifactError, load_frozen, reconstruct_trajectories
+    from lapla.prior.features import reconstruct_trajectories
+    from lapla.prior.frozen import PriorArtifactError, load_frozen
 
     try:
         poses = load_poses(args.input)

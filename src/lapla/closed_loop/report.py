@@ -14,6 +14,7 @@ from lapla.closed_loop import metrics
 from lapla.closed_loop import scenarios as scenario_file
 from lapla.closed_loop.shard import read_rows
 from lapla.config.eval_closed import EXPERT
+from lapla.vla.policies import POLICIES, policy
 
 # The paper's closed-loop table (AlpaSim, 60 scenarios; LaTeX table "Closed-loop planning
 # performance on AlpaSim"), published numbers: FC, OR, RC, SR in %, FPS.
@@ -48,8 +49,8 @@ def row_label(row: str, params) -> str:
     config = json.loads(path.read_text()) if path.is_file() else {}
     if config.get("kind") == KIND:
         return LABELS.get(config.get("name"), row)
-    variant = config.get("vla", {}).get("variant", row)
-    return "ar_tokens" if variant == "ar_tokens" else f"LaPla {variant}"
+    variant = config.get("vla", {}).get("variant")
+    return policy(variant).label() if variant in POLICIES else row
 
 
 def collect(params, root: str | Path) -> dict:

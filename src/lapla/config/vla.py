@@ -8,8 +8,8 @@ from pydantic import Field, model_validator
 
 from lapla.config import KeyValueError, NonNegInt, PosInt, Section
 from lapla.data.route import ROUTE_POINTS
+from lapla.vla.policies import VARIANTS, policy
 
-VARIANTS = ("M3", "M3_no_vqa", "M2", "M1", "ar_tokens")
 # LoRA on the language model's attention projections only (a plain q/k/v/o list would also hit
 # the image tokenizer's attention block, whose projections share those names).
 LORA_TARGETS = r".*text_model\.layers\.\d+\.self_attn\.(q_proj|k_proj|v_proj|o_proj)"
@@ -74,7 +74,7 @@ class TrainParams(Section):
 class Params(Section):
     """The LaPla VLA and its fine-tuning (paper Sec. "Unified VLA Framework")."""
 
-    variant: Literal["M3", "M3_no_vqa", "M2", "M1", "ar_tokens"] = "M3"
+    variant: Literal[VARIANTS] = "M3"  # a registered policy (lapla.vla.policies)
     seed: NonNegInt | None = None  # the training seed (heads, order of batches); null = base.seed
     data: str = "data/extract"
     checkpoints: str = "models/finetune"  # a DVC persist out: `last.ckpt` resumes a killed run
@@ -118,8 +118,8 @@ class Params(Section):
 
     @property
     def num_candidates(self) -> int:
-        return 1 if (self.deterministic or self.variant in ("M1", "ar_tokens")) else self.candidates
+        return 1 if (self.deterministic or policy(self.variant).single_candidate) else self.candidates
 
     @property
     def uses_vqa(self) -> bool:
-        return self.variant in ("M3", "M2", "M1", "ar_tokens") and self.vqa_weight > 0
+        return policy(self.variant).vqa and self.vqa_weight > 0

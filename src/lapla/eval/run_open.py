@@ -119,13 +119,14 @@ def run(params, dataset_dir: str, seed: int) -> dict:
     planner_info = {}
     if params.planner:
         from lapla.vla.planner import Planner, artifact_digest
+        from lapla.vla.policies import policy
 
         planner = Planner.load(params.planner)
         outs = [planner.plan(observation(fr)) for fr in val]
         variant = planner.params.variant
         cands = np.stack([o["candidates"][..., :2] for o in outs])
         plan = np.stack([o["plan"][:, :2] for o in outs])
-        predictions[f"LaPla {variant} (N=1 plan)"] = (plan, cands)
+        predictions[policy(variant).open_loop_row()] = (plan, cands)
         planner_info = {
             "variant": variant,
             "candidates": int(cands.shape[1]),
@@ -134,7 +135,7 @@ def run(params, dataset_dir: str, seed: int) -> dict:
         }
         if params.blank_cameras:  # the camera-use check: same frames, every view black
             blanked = np.stack([planner.plan(observation(fr), blank=True)["plan"][:, :2] for fr in val])
-            predictions[f"LaPla {variant} (N=1 plan, cameras blanked)"] = (blanked, None)
+            predictions[policy(variant).open_loop_row(blanked=True)] = (blanked, None)
             planner_info["cameras_blanked_plan_change_m"] = float(np.linalg.norm(plan - blanked, axis=-1).mean())
         planner_info.update(input_checks(planner, val, plan))
     rows, commands, figures = [], {}, []

@@ -52,3 +52,14 @@ def ade_fde(predicted: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor
     """Mean and final displacement errors (metres) of (..., T, 2) positions, averaged over ..."""
     error = torch.linalg.norm(predicted - target, dim=-1)
     return error.mean(), error[..., -1].mean()
+
+
+@torch.no_grad()
+def reconstruct_trajectories(model, poses: torch.Tensor) -> torch.Tensor:
+    """(N, L, 3) ego-frame poses at the prior's dt -> (N, L, 3) reconstructed poses: encode ->
+    quantize -> decode -> cumulative sum of displacements from each first pose; the heading is
+    the decoded heading (the first pose is kept as given)."""
+    x_hat, _, _ = model.reconstruct(features_from_poses(poses))
+    xy = waypoints_from_features(x_hat, start=poses[:, 0])
+    rest = torch.cat([xy, x_hat[..., 2:3]], dim=-1)
+    return torch.cat([poses[:, :1], rest], dim=1)

@@ -17,7 +17,6 @@ import hashlib
 import json
 from pathlib import Path
 
-import torch
 from safetensors.torch import save_file
 
 from lapla.data.shards import file_sha256
@@ -149,16 +148,3 @@ def load_frozen(path_or_uri: str | Path) -> ResidualVQVAE:
         p.requires_grad_(False)
     model.artifact_sha256 = manifest["artifact_sha256"]
     return model
-
-
-@torch.no_grad()
-def reconstruct_trajectories(model: ResidualVQVAE, poses: torch.Tensor) -> torch.Tensor:
-    """(N, L, 3) ego-frame poses at the prior's dt -> (N, L, 3) reconstructed poses: encode ->
-    quantize -> decode -> cumulative sum of displacements from each first pose; the heading is
-    the decoded heading (the first pose is kept as given)."""
-    from lapla.prior.features import features_from_poses, waypoints_from_features
-
-    x_hat, _, _ = model.reconstruct(features_from_poses(poses))
-    xy = waypoints_from_features(x_hat, start=poses[:, 0])
-    rest = torch.cat([xy, x_hat[..., 2:3]], dim=-1)
-    return torch.cat([poses[:, :1], rest], dim=1)

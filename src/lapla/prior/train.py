@@ -13,7 +13,7 @@ from torch.utils.data import DataLoader, TensorDataset
 
 from lapla.prior import kdisk
 from lapla.prior.data import feature_scale, load_windows
-from lapla.prior.features import features_from_poses, waypoints_from_features
+from lapla.prior.features import reconstruct_trajectories
 from lapla.prior.module import PriorModule, evaluate
 from lapla.prior.rvq_vae import PriorConfig, ResidualVQVAE
 
@@ -130,12 +130,9 @@ def score_kdisk(codebook: np.ndarray, windows: torch.Tensor, history_steps: int)
 
 
 def reconstruct_poses(model: ResidualVQVAE, poses: torch.Tensor) -> torch.Tensor:
-    """Reconstruct a whole trajectory (N, 3) with a prior: features -> encode -> quantize ->
-    decode -> cumulative sum from the first pose. Returns (N, 2) positions."""
-    with torch.no_grad():
-        x_hat, _, _ = model.reconstruct(features_from_poses(poses[None]))
-    positions = waypoints_from_features(x_hat, start=poses[None, 0])[0]
-    return torch.cat([poses[:1, :2], positions])
+    """Reconstruct a whole trajectory (N, 3) with a prior (:func:`reconstruct_trajectories`).
+    Returns (N, 2) positions."""
+    return reconstruct_trajectories(model, poses[None])[0, :, :2]
 
 
 def reconstruct_poses_kdisk(codebook: np.ndarray, poses: np.ndarray) -> np.ndarray:

@@ -39,7 +39,6 @@ def register_artifact(name: str, artifact_path: str, sha256: str, alias: str, ta
 # ------------------------------------------------------------------ lapla-planner: an MLflow pyfunc model
 
 PLANNER_MODEL_FILE = Path(__file__).with_name("planner_model.py")
-OPEN_ROW = "LaPla {variant} (N=1 plan)"  # the eval_open row of the planner's own plan
 REQUIREMENTS = (
     "mlflow",
     "torch",
@@ -101,7 +100,9 @@ def read_eval_open(path: str | Path, variant: str) -> dict | None:
     digest = (data.get("planner") or {}).get("digest")
     if not digest:
         raise RegistrationError(f"{path}: missing planner.digest (the scored planner's artifact digest)")
-    label = OPEN_ROW.format(variant=variant)
+    from lapla.vla.policies import policy  # here: the freeze stage imports this module too
+
+    label = policy(variant).open_loop_row()
     rows = data.get("rows") or {}
     if label not in rows:
         raise RegistrationError(f"{path}: no row {label!r} (rows: {sorted(rows)})")

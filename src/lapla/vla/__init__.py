@@ -2,7 +2,8 @@
 
 backbone.py (Emu3: tiny embedded or a local checkpoint), tokenizer.py, sequence.py (X = [V, A, N,
 P, Q]), heads.py (phi_hist/phi_fut, perturbations, cumsum decoding, headings, BoN loss, selection),
-model.py (LaPlaModel, variants M3/M3_no_vqa/M2/M1), ar_tokens.py (the AutoVLA-style baseline),
+policies.py (the registry: what each vla.variant builds), model.py (LaPlaModel: M3, M3_no_vqa),
+m2_trainable_decoder.py (M2), m1_mlp.py (M1), ar_tokens.py (the AutoVLA-style baseline),
 data.py, module.py (Lightning, checkpoints, resume, the stage's logic), planner.py (export and
 :class:`Planner`).
 """

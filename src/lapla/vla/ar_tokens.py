@@ -3,8 +3,8 @@ decoded autoregressively, on the same backbone and inputs as LaPla.
 
 Action vocabulary. A K-Disk codebook of local motions (:func:`fit_codebook`, i.e.
 :func:`lapla.prior.kdisk.fit_kdisk` on the train split's valid per-step motions; fitted by
-:func:`fit_train_codebook` in ``fit_vla``, stored in the planner's ``config.json`` under
-``extra.kdisk_codebook`` and handed back by :func:`set_codebook` in ``Planner.load``). Its K
+:func:`fit_vocabulary` in ``fit_vla``, stored in the planner's ``config.json`` under
+``extra.kdisk_codebook`` and passed to the model's constructor by ``fit_vla`` and ``Planner.load``). Its K
 entries become K new tokens ``<|action_k|>`` of the tokenizer, with ids ``V .. V+K-1`` right after
 the backbone's V embedding rows, and the backbone's token embedding and LM head are resized by K
 rows (:func:`install_action_vocabulary`): :class:`ExtendedEmbedding` and :class:`ExtendedLMHead`
@@ -43,11 +43,10 @@ from torch import nn
 from transformers.models.emu3.modeling_emu3 import Emu3TextModel
 
 from lapla.prior import kdisk
-from lapla.vla.heads import MLP, with_heading
-from lapla.vla.model import LaPlaModel, adapt_backbone
+from lapla.vla.heads import with_heading
+from lapla.vla.model import LaPlaModel
 from lapla.vla.sequence import IGNORE
 
-_CODEBOOK: np.ndarray | None = None
 RESERVED = "<|lapla_reserved_{:06d}|>"
 
 
@@ -75,15 +74,6 @@ def fit_codebook(future_poses: np.ndarray, size: int, seed: int = 0, valid: np.n
     return kdisk.fit_kdisk(motions.reshape(-1, 3), size, seed=seed)
 
 
-def fit_train_codebook(
-    train_enc, size: int, seed: int, corpus: str = "frames", corpus_dir: str | None = None, layout=None
-) -> np.ndarray:
-    """:func:`fit_vocabulary`, made current for the next :class:`ARTokensModel`."""
-    codebook = fit_vocabulary(train_enc, size, seed, corpus, corpus_dir, layout)
-    set_codebook(codebook)
-    return codebook
-
-
 def fit_vocabulary(
     train_enc, size: int, seed: int, corpus: str = "frames", corpus_dir: str | None = None, layout=None
 ) -> np.ndarray:
@@ -107,12 +97,6 @@ def vocabulary_ade(codebook: np.ndarray, enc) -> float:
     err = np.linalg.norm(rec[..., :2] - fut[..., :2], axis=-1)
     valid = enc.future_valid.numpy()
     return float(err[valid].mean()) if valid.any() else float("nan")
-
-
-def set_codebook(codebook: np.ndarray) -> None:
-    """The codebook the next :class:`ARTokensModel` is built with (``build_module`` has no data)."""
-    global _CODEBOOK
-    _CODEBOOK = np.asarray(codebook, np.float32)
 
 
 def add_action_tokens(tokenizer, size: int) -> list[int]:
@@ -232,8 +216,11 @@ def _cache_of(output):
 class ARTokensModel(LaPlaModel):
     """LaPla's backbone, LoRA, phi_hist and sequence, with action tokens in place of the queries.
 
-    Shares :class:`LaPlaModel`'s helpers (embed, history_latents, train, trainable_*), not its
-    heads: ``__init__`` builds only what this variant has."""
+    Shares :class:`LaPlaModel`'s construction and helpers (embed, history_latents, context, train,
+    trainable_*); its heads are the action vocabulary (:meth:`build_heads`), and it has no action
+    queries."""
+
+    action_queries = False
 
     def __init__(
         self,
@@ -245,28 +232,19 @@ class ARTokensModel(LaPlaModel):
         history_steps: int,
         n_visual: int,
         dt: float,
-        codebook: np.ndarray | None = None,
+        codebook: np.ndarray,
     ):
-        nn.Module.__init__(self)
-        codebook = _CODEBOOK if codebook is None else codebook
-        if codebook is None:
-            raise ValueError(
-                "ar_tokens needs its K-Disk codebook: fit_vla fits it on the train split "
-                "(fit_train_codebook), Planner.load reads it from the artifact (set_codebook)"
-            )
-        self.params, self.variant = params, params.variant
-        self.T, self.P = future_steps, history_steps
-        self.emu = adapt_backbone(backbone, params)
-        self.tokenizer = tokenizer
-        d = backbone.config.text_config.hidden_size
-        self.prior = prior
-        for p in prior.parameters():
-            p.requires_grad_(False)
-        self.phi_hist = MLP(prior.config.latent_dim, d * params.hidden_mult, d)  # as LaPla's (same seed, same init)
+        # LaPla's shared parts, built as LaPla builds them (same seeds, same initial phi_hist);
+        # no action queries
+        super().__init__(
+            backbone, tokenizer, prior, params, future_steps, history_steps, n_visual, dt, codebook=codebook
+        )
+
+    def build_heads(self, prior, params, d: int, wide: int, codebook: np.ndarray) -> None:
+        """The action vocabulary: the codebook, and its K new token rows in the backbone."""
         self.register_buffer("codebook", torch.as_tensor(np.asarray(codebook, np.float32)), persistent=False)
-        self.action_ids = install_action_vocabulary(self.emu, tokenizer, len(codebook), params.backbone.seed + 3)
+        self.action_ids = install_action_vocabulary(self.emu, self.tokenizer, len(codebook), params.backbone.seed + 3)
         self.base_vocab = self.action_ids[0]
-        self.build_conditioning(tokenizer, params, d, n_visual, history_steps, future_steps, dt)
 
     @property
     def K(self) -> int:

@@ -2,8 +2,8 @@
 need not import (loading the default planner in a fresh process took 15.6 s of CPU without it
 against 19.1 s with it, the mean of three each, on a 2-core AMD EPYC under load).
 
-:func:`build_model` is the one place a variant name picks its model class; training wraps the
-model in its LightningModule (:func:`lapla.vla.module.build_module`), serving loads the trained
+:func:`build_model` builds the model class of the variant's policy (:mod:`lapla.vla.policies`);
+training wraps it in the policy's LightningModule (:func:`lapla.vla.module.build_module`), serving loads the trained
 tensors into it (:meth:`lapla.vla.planner.Planner.load`)."""
 
 from __future__ import annotations
@@ -22,23 +22,22 @@ def seed_all(seed: int) -> None:
 
 
 def build_model(params, layout, backbone, tok, prior, n_visual: int, codebook: np.ndarray | None = None):
-    """The variant's model (LoRA + heads around ``backbone``), built from the generators' current
-    state; ``codebook``: ar_tokens' K-Disk codebook (None: the one :func:`lapla.vla.ar_tokens.set_codebook`
-    handed over)."""
-    if params.variant == "ar_tokens":
-        from lapla.vla.ar_tokens import ARTokensModel
+    """The model of ``vla.variant``'s policy (:mod:`lapla.vla.policies`: LoRA + heads around
+    ``backbone``), built from the generators' current state; ``codebook``: the K-Disk action
+    vocabulary of a policy that has one (ar_tokens), required there and refused elsewhere."""
+    from lapla.vla.policies import policy
 
-        return ARTokensModel(
-            backbone,
-            tok,
-            prior,
-            params,
-            layout.future_steps,
-            layout.history_steps,
-            n_visual,
-            layout.dt,
-            codebook=codebook,
+    pol = policy(params.variant)
+    if pol.action_vocabulary != (codebook is not None):
+        raise ValueError(
+            f"vla.variant {params.variant}: "
+            + (
+                "needs its K-Disk codebook (fit_vla fits it, Planner.load reads it from the artifact)"
+                if pol.action_vocabulary
+                else "has no action vocabulary, but a codebook was given"
+            )
         )
-    from lapla.vla.model import LaPlaModel
-
-    return LaPlaModel(backbone, tok, prior, params, layout.future_steps, layout.history_steps, n_visual, layout.dt)
+    extra = {"codebook": codebook} if pol.action_vocabulary else {}
+    return pol.model_class()(
+        backbone, tok, prior, params, layout.future_steps, layout.history_steps, n_visual, layout.dt, **extra
+    )

@@ -7,6 +7,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from lapla.prior.features import waypoints_from_features
+
 
 class MLP(nn.Module):
     def __init__(self, d_in: int, d_hidden: int, d_out: int):
@@ -68,7 +70,7 @@ def waypoints(features: torch.Tensor) -> torch.Tensor:
     """(..., T, 3) decoded (dx, dy, theta) -> (..., T, 3) poses: cumsum of displacements from the
     current pose (the origin of the ego frame); the heading is the direction of travel
     (:func:`heading_from_positions`), not the decoded theta."""
-    return with_heading(torch.cumsum(features[..., :2], dim=-2))
+    return with_heading(waypoints_from_features(features))
 
 
 def bon_loss(candidates: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, beta: float):

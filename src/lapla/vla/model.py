@@ -5,25 +5,23 @@ language model's attention projections, selected by a regex so the image tokeniz
 left alone; or every weight of the language model), the action queries P, phi_hist, phi_route
 (``vla.route_tokens`` > 0, beyond the paper), phi_fut, the perturbation bases/scales and (N > 1) the selector phi_score,
 which learns from detached query states which candidate Best-of-N training picks, so the
-deterministic plan is the candidate the scene calls for. Variants: ``M3`` (frozen prior
-decoder), ``M3_no_vqa`` (same, no VQA suffix), ``M2`` (a trainable copy of the prior decoder,
-initialised from it), ``M1`` (an MLP regressing waypoints from the query states; no prior). The
+deterministic plan is the candidate the scene calls for. This class is the ``M3`` (frozen prior
+decoder) and ``M3_no_vqa`` (same, no VQA suffix) policies; ``M2`` (m2_trainable_decoder.py) and
+``M1`` (m1_mlp.py) subclass it and change only the heads (lapla.vla.policies lists them). The
 frozen backbone and prior stay in eval mode even while the module trains (no dropout, the prior's
 EMA codebooks never update). Hidden states come from the base model's ``last_hidden_state``.
 """
 
 from __future__ import annotations
 
-import copy
-
 import torch
 from peft import LoraConfig, inject_adapter_in_model
 from torch import nn
 
-from lapla.vla.heads import MLP, Perturbation, waypoints, with_heading
+from lapla.vla.heads import MLP, Perturbation, waypoints
 from lapla.vla.sequence import SequenceLayout, instruction_table
 
-M1_FEATURE_SCALE = (5.0, 5.0, 1.0)
+M1_FEATURE_SCALE = (5.0, 5.0, 1.0)  # M1 (no prior): the history features' scale into phi_hist
 
 
 ROUTE_SCALE_M = 20.0  # route points are fed to phi_route in units of this
@@ -50,8 +48,24 @@ def adapt_backbone(backbone, params):
 
 
 class LaPlaModel(nn.Module):
+    """The ``M3`` / ``M3_no_vqa`` policies; subclasses change the heads only (:meth:`build_heads`,
+    :meth:`decode_features` or :meth:`decode`), so every variant builds the shared parts the same
+    way and in the same order (the same seeds give the same initial tensors)."""
+
+    uses_prior = True  # the frozen prior encodes the history and (M3) decodes the plan
+    action_queries = True  # the T learnable queries P in the sequence
+
     def __init__(
-        self, backbone, tokenizer, prior, params, future_steps: int, history_steps: int, n_visual: int, dt: float
+        self,
+        backbone,
+        tokenizer,
+        prior,
+        params,
+        future_steps: int,
+        history_steps: int,
+        n_visual: int,
+        dt: float,
+        **head_args,
     ):
         super().__init__()
         self.params, self.variant = params, params.variant
@@ -60,29 +74,27 @@ class LaPlaModel(nn.Module):
         self.tokenizer = tokenizer
         d = backbone.config.text_config.hidden_size
         wide = d * params.hidden_mult
-        self.prior = prior if self.variant != "M1" else None
+        self.prior = prior if self.uses_prior else None
         if self.prior is not None:
             for p in self.prior.parameters():
                 p.requires_grad_(False)
-        g = torch.Generator().manual_seed(params.backbone.seed + 1)
-        self.queries = nn.Parameter(torch.randn(self.T, d, generator=g) * 0.02)
+        if self.action_queries:
+            g = torch.Generator().manual_seed(params.backbone.seed + 1)
+            self.queries = nn.Parameter(torch.randn(self.T, d, generator=g) * 0.02)
         d_hist = prior.config.latent_dim if self.prior is not None else 3
         self.phi_hist = MLP(d_hist, wide, d)
-        if self.variant == "M1":
-            self.head = MLP(d, wide, 3)
-        else:
-            d_z = prior.config.latent_dim
-            self.phi_fut = MLP(d, wide, d_z)
-            self.perturb = Perturbation(
-                params.num_candidates, d_z, deterministic=params.num_candidates == 1, seed=params.backbone.seed + 2
-            )
-            if params.num_candidates > 1:  # the selector: which candidate will be closest to GT
-                self.phi_score = MLP(d, wide, params.num_candidates)
-            if self.variant == "M2":
-                self.decoder = copy.deepcopy(prior.f_dec)
-                for p in self.decoder.parameters():
-                    p.requires_grad_(True)
+        self.build_heads(prior, params, d, wide, **head_args)
         self.build_conditioning(tokenizer, params, d, n_visual, history_steps, future_steps, dt)
+
+    def build_heads(self, prior, params, d: int, wide: int) -> None:
+        """phi_fut into the prior's latent space, the N perturbations and (N > 1) the selector."""
+        d_z = prior.config.latent_dim
+        self.phi_fut = MLP(d, wide, d_z)
+        self.perturb = Perturbation(
+            params.num_candidates, d_z, deterministic=params.num_candidates == 1, seed=params.backbone.seed + 2
+        )
+        if params.num_candidates > 1:  # the selector: which candidate will be closest to GT
+            self.phi_score = MLP(d, wide, params.num_candidates)
 
     def build_conditioning(
         self, tokenizer, params, d: int, n_visual: int, history_steps: int, future_steps: int, dt: float
@@ -115,14 +127,11 @@ class LaPlaModel(nn.Module):
     def decode(self, h: torch.Tensor) -> torch.Tensor:
         """Query states (B, T, d) -> candidates (B, N, T, 3) (x, y, heading; the heading is each
         step's direction of travel, :func:`lapla.vla.heads.heading_from_positions`)."""
-        if self.variant == "M1":  # the head's third output is never read
-            return with_heading(self.head(h))[:, None]
-        z = self.perturb(self.phi_fut(h))
-        if self.variant == "M2":
-            feats = self.decoder(z) * self.prior.feature_scale
-        else:
-            feats = self.prior.decode(z)
-        return waypoints(feats)
+        return waypoints(self.decode_features(self.perturb(self.phi_fut(h))))
+
+    def decode_features(self, z: torch.Tensor) -> torch.Tensor:
+        """Latents (B, N, T, d_z) -> per-step features through the frozen prior decoder."""
+        return self.prior.decode(z)
 
     def context(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """Embeddings and mask of the conditioning [V, A, R, N]: visual tokens, phi_hist of the

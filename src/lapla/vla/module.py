@@ -20,10 +20,12 @@ import time
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 import torch
 import torch.nn.functional as F
 
 from lapla.vla.heads import bon_loss, select, select_loss
+from lapla.vla.policies import policy
 from lapla.vla.sequence import IGNORE
 
 LAST = "last.ckpt"
@@ -48,6 +50,12 @@ def run_config(params, layout, seed: int, prior_sha256: str, dataset_digest: str
     }
 
 
+def vqa_loss(out: dict, batch: dict) -> torch.Tensor:
+    """L_vqa (paper Eq. "vqa_loss"): the answers' next-token cross-entropy, averaged over the
+    answer tokens (questions and padding are IGNORE in ``vqa_labels``)."""
+    return F.cross_entropy(out["vqa_logits"].flatten(0, 1).float(), batch["vqa_labels"].flatten(), ignore_index=IGNORE)
+
+
 class VLAModule(L.LightningModule):
     def __init__(self, model, params, dt: float, config: dict | None = None):
         super().__init__()
@@ -67,9 +75,7 @@ class VLAModule(L.LightningModule):
             res["loss_select"] = select_loss(out["scores"], best, batch["future_valid"])
             res["loss"] = res["loss"] + res["loss_select"]
         if "vqa_logits" in out:
-            vqa = F.cross_entropy(
-                out["vqa_logits"].flatten(0, 1).float(), batch["vqa_labels"].flatten(), ignore_index=-100
-            )
+            vqa = vqa_loss(out, batch)
             res["loss_vqa"] = vqa
             res["loss"] = res["loss"] + self.params.vqa_weight * vqa
         return res
@@ -177,9 +183,7 @@ class ARModule(VLAModule):
             keep = labels != IGNORE
             res["token_accuracy"] = (logits.argmax(-1)[keep] == labels[keep]).float().mean()
         if "vqa_logits" in out:
-            vqa = F.cross_entropy(
-                out["vqa_logits"].flatten(0, 1).float(), batch["vqa_labels"].flatten(), ignore_index=IGNORE
-            )
+            vqa = vqa_loss(out, batch)
             res["loss_vqa"] = vqa
             res["loss"] = ce + self.params.vqa_weight * vqa
         return res
@@ -442,17 +446,20 @@ def fit_vla(
     val_rows = read_rows(params.data, "val", params.train.max_val_frames)
     train_enc, val_enc = encode_rows(train_rows, *args), encode_rows(val_rows, *args)
     del train_rows
-    if params.variant == "ar_tokens":  # the action vocabulary: K-Disk on the train split's local motions
-        from lapla.vla.ar_tokens import fit_train_codebook, vocabulary_ade
+    codebook = None
+    if policy(params.variant).action_vocabulary:  # K-Disk on the train split's local motions
+        from lapla.vla.ar_tokens import fit_vocabulary, vocabulary_ade
 
-        codebook = fit_train_codebook(
+        codebook = fit_vocabulary(
             train_enc, params.kdisk_size, seed, params.kdisk_corpus, str(Path(params.data) / "trajectories"), layout
         )
         log(
             f"finetune: ar_tokens vocabulary: {len(codebook)} K-Disk tokens fitted on the {params.kdisk_corpus} "
             f"corpus; reconstruction ADE on val {vocabulary_ade(codebook, val_enc):.3f} m"
         )
-    model, module = build_module(params, layout, backbone, tok, prior, train_enc.visual_ids.shape[1], seed, config)
+    model, module = build_module(
+        params, layout, backbone, tok, prior, train_enc.visual_ids.shape[1], seed, config, codebook=codebook
+    )
     counts = model.parameter_counts()
     log(
         f"finetune: {params.variant}: backbone {counts['backbone']:,} parameters (tune: {params.tune}), trainable "
@@ -521,14 +528,24 @@ def _quiet(*_args, **_kwargs) -> None:
     """The log of ranks other than 0."""
 
 
-def build_module(params, layout, backbone, tok, prior, n_visual: int, seed: int, config: dict | None = None):
-    """Seeded construction of the model (LoRA + heads) and its LightningModule."""
+def build_module(
+    params,
+    layout,
+    backbone,
+    tok,
+    prior,
+    n_visual: int,
+    seed: int,
+    config: dict | None = None,
+    codebook: np.ndarray | None = None,
+):
+    """Seeded construction of the policy's model (LoRA + heads) and its LightningModule
+    (:mod:`lapla.vla.policies`); ``codebook``: the action vocabulary of a policy that has one."""
     from lapla.vla.build import build_model
 
     L.seed_everything(seed, workers=True, verbose=False)
-    model = build_model(params, layout, backbone, tok, prior, n_visual)
-    mcls = ARModule if params.variant == "ar_tokens" else VLAModule
-    return model, mcls(model, params, layout.dt, config)
+    model = build_model(params, layout, backbone, tok, prior, n_visual, codebook=codebook)
+    return model, policy(params.variant).module_class()(model, params, layout.dt, config)
 
 
 def camera_check(result: dict, params, layout) -> dict:

@@ -166,6 +166,7 @@ class Planner:
         from lapla.prior.frozen import load_frozen
         from lapla.vla.backbone import load_backbone
         from lapla.vla.build import build_model, seed_all
+        from lapla.vla.policies import policy
 
         path = resolve_planner(path)
         config = json.loads((path / CONFIG).read_text())
@@ -179,7 +180,7 @@ class Planner:
                 f"{path}/prior: sha256 {prior.artifact_sha256} is not the planner's {config['prior_sha256']}"
             )
         codebook = None
-        if params.variant == "ar_tokens":
+        if policy(params.variant).action_vocabulary:
             codebook = np.asarray(config["extra"]["kdisk_codebook"], np.float32)
         seed_all(0)  # as training's build_module(seed 0) seeds (the trained tensors are then loaded)
         model = build_model(params, layout, backbone, tok, prior, config["n_visual"], codebook=codebook)

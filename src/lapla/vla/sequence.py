@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from lapla.data.schema import COMMANDS
+from lapla.prior.features import features_from_poses
 
 COMMAND_TEXT = {"left": "turn left", "straight": "go straight", "right": "turn right"}
 IGNORE = -100
@@ -55,8 +56,7 @@ class SequenceLayout:
 
 def history_features(ego_history: np.ndarray, history_valid: np.ndarray) -> np.ndarray:
     """(P+1, 3) poses -> (P, 3) prior features (dx, dy, theta), zero where a pose is missing."""
-    poses = np.asarray(ego_history, np.float32)
-    feat = np.concatenate([poses[1:, :2] - poses[:-1, :2], poses[1:, 2:3]], axis=-1)
+    feat = features_from_poses(torch.from_numpy(np.array(ego_history, np.float32))).numpy()
     valid = np.asarray(history_valid, bool)
     ok = valid[1:] & valid[:-1]
     feat[~ok] = 0.0

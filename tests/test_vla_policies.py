@@ -1,0 +1,101 @@
+"""The policy registry: every vla.variant is one registered policy, built from its entry alone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from conftest import FrameFactory
+from test_vla_common import vla_params, write_dataset, write_prior
+
+from lapla.config.vla import Params
+from lapla.vla.policies import POLICIES, VARIANTS, policy
+
+
+def test_the_config_accepts_exactly_the_registered_variants():
+    assert set(VARIANTS) == {"M3", "M3_no_vqa", "M2", "M1", "ar_tokens"}
+    for name in VARIANTS:
+        assert Params(variant=name).variant == name
+    with pytest.raises(ValueError, match="variant"):
+        Params(variant="M4")
+    with pytest.raises(ValueError, match="unknown vla.variant 'M4': one of M3, M3_no_vqa, M2, M1, ar_tokens"):
+        policy("M4")
+
+
+def test_the_facts_the_pipeline_reads_come_from_the_policy():
+    many = {v: Params(variant=v, deterministic=False, candidates=6) for v in VARIANTS}
+    assert {v: p.num_candidates for v, p in many.items()} == {"M3": 6, "M3_no_vqa": 6, "M2": 6, "M1": 1, "ar_tokens": 1}
+    assert {v: p.uses_vqa for v, p in many.items()} == {
+        "M3": True, "M3_no_vqa": False, "M2": True, "M1": True, "ar_tokens": True,
+    }  # fmt: skip
+    assert Params(variant="M3", vqa_weight=0).uses_vqa is False
+    assert [p.label() for p in POLICIES.values()] == [
+        "LaPla M3",
+        "LaPla M3_no_vqa",
+        "LaPla M2",
+        "LaPla M1",
+        "ar_tokens",
+    ]
+    assert policy("M3").open_loop_row() == "LaPla M3 (N=1 plan)"
+    assert policy("M3").open_loop_row(blanked=True) == "LaPla M3 (N=1 plan, cameras blanked)"
+
+
+@pytest.fixture(scope="module")
+def parts(tmp_path_factory):
+    from lapla.prior.frozen import load_frozen
+    from lapla.vla.data import encode_rows, read_rows
+    from lapla.vla.module import prepare_backbone
+
+    tmp = tmp_path_factory.mktemp("policies")
+    factory = FrameFactory()
+    data = write_dataset(tmp / "data", factory)
+    params = vla_params(tmp, data)
+    lay = factory.layout
+    backbone_dir = prepare_backbone(params, str(data), lay.history_steps, lay.future_steps, lay.dt, "d", log=print)[2]
+    return {
+        "layout": lay,
+        "prior": load_frozen(write_prior(tmp)),
+        "params": params,
+        "backbone_dir": backbone_dir,
+        "data": data,
+        "encode_rows": encode_rows,
+        "read_rows": read_rows,
+    }
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_each_policy_builds_its_own_classes_and_plans(parts, variant):
+    from lapla.vla.backbone import load_backbone
+    from lapla.vla.build import build_model, seed_all
+    from lapla.vla.data import VLADataModule
+    from lapla.vla.module import build_module
+
+    layout, prior = parts["layout"], parts["prior"]
+    params = parts["params"].model_copy(update={"variant": variant, "deterministic": False})
+    pol = policy(variant)
+    backbone, tok = load_backbone(parts["backbone_dir"])
+    lay = layout
+    enc = parts["encode_rows"](
+        parts["read_rows"](str(parts["data"]), "train"),
+        backbone,
+        params.backbone.image_size,
+        lay.history_steps,
+        lay.future_steps,
+    )
+    n_visual = enc.visual_ids.shape[1]
+    codebook = np.array([[0.5, 0.0, 0.0], [1.0, 0.0, 0.0], [0.9, 0.1, 0.1]], np.float32)
+    book = codebook if pol.action_vocabulary else None
+    model, module = build_module(params, layout, backbone, tok, prior, n_visual, 0, codebook=book)
+    assert type(model) is pol.model_class() and type(module) is pol.module_class()
+    assert hasattr(model, "queries") == (variant != "ar_tokens")
+    assert (model.prior is None) == (variant == "M1")
+    batch = next(iter(VLADataModule(enc, enc, tok, params, 0).val_dataloader()))
+    model.eval()
+    with torch.no_grad():
+        out = model(batch)
+    assert out["candidates"].shape[1:] == (params.num_candidates, layout.future_steps, 3)
+    assert torch.isfinite(out["candidates"]).all()
+    seed_all(0)
+    wrong = None if pol.action_vocabulary else codebook  # the codebook goes with the policy that has one
+    with pytest.raises(ValueError, match="codebook"):
+        build_model(params, layout, *load_backbone(parts["backbone_dir"]), prior, n_visual, codebook=wrong)
