@@ -31,10 +31,11 @@ class Policy:
     single_candidate: bool = False  # plans one trajectory whatever vla.candidates (no perturbation head)
     vqa: bool = True  # the VQA suffix is part of its training (with vla.vqa_weight > 0)
     action_vocabulary: bool = False  # needs a K-Disk codebook fitted before the model is built
+    label_prefix: str = "LaPla "  # the closed-loop row is "<label_prefix><name>"
 
     def label(self) -> str:
-        """The row name in the closed-loop table (and the registry's description)."""
-        return self.name if self.name == "ar_tokens" else f"LaPla {self.name}"
+        """The row name in the closed-loop table."""
+        return f"{self.label_prefix}{self.name}"
 
     def open_loop_row(self, blanked: bool = False) -> str:
         """The open-loop row of the policy's own plan (``eval_open``'s table and the registry's gate);
@@ -80,6 +81,7 @@ POLICIES: dict[str, Policy] = {
             "the AutoVLA-style baseline: K-Disk action tokens decoded autoregressively",
             single_candidate=True,
             action_vocabulary=True,
+            label_prefix="",
         ),
     )
 }
