@@ -43,6 +43,7 @@ def test_the_facts_the_pipeline_reads_come_from_the_policy():
 @pytest.fixture(scope="module")
 def parts(tmp_path_factory):
     from lapla.prior.frozen import load_frozen
+    from lapla.vla.backbone import load_backbone
     from lapla.vla.data import encode_rows, read_rows
     from lapla.vla.module import prepare_backbone
 
@@ -52,14 +53,17 @@ def parts(tmp_path_factory):
     params = vla_params(tmp, data)
     lay = factory.layout
     backbone_dir = prepare_backbone(params, str(data), lay.history_steps, lay.future_steps, lay.dt, "d", log=print)[2]
+    # the visual tokens come from the frozen image tokenizer, which no policy changes: encoded once
+    rows = read_rows(str(data), "train")
+    enc = encode_rows(
+        rows, load_backbone(backbone_dir)[0], params.backbone.image_size, lay.history_steps, lay.future_steps
+    )
     return {
         "layout": lay,
         "prior": load_frozen(write_prior(tmp)),
         "params": params,
         "backbone_dir": backbone_dir,
-        "data": data,
-        "encode_rows": encode_rows,
-        "read_rows": read_rows,
+        "enc": enc,
     }
 
 
@@ -73,15 +77,8 @@ def test_each_policy_builds_its_own_classes_and_plans(parts, variant):
     layout, prior = parts["layout"], parts["prior"]
     params = parts["params"].model_copy(update={"variant": variant, "deterministic": False})
     pol = policy(variant)
-    backbone, tok = load_backbone(parts["backbone_dir"])
-    lay = layout
-    enc = parts["encode_rows"](
-        parts["read_rows"](str(parts["data"]), "train"),
-        backbone,
-        params.backbone.image_size,
-        lay.history_steps,
-        lay.future_steps,
-    )
+    backbone, tok = load_backbone(parts["backbone_dir"])  # fresh: building a policy adapts it in place
+    enc = parts["enc"]
     n_visual = enc.visual_ids.shape[1]
     codebook = np.array([[0.5, 0.0, 0.0], [1.0, 0.0, 0.0], [0.9, 0.1, 0.1]], np.float32)
     book = codebook if pol.action_vocabulary else None
