@@ -216,29 +216,11 @@ def _cache_of(output):
 class ARTokensModel(LaPlaModel):
     """LaPla's backbone, LoRA, phi_hist and sequence, with action tokens in place of the queries.
 
-    Shares :class:`LaPlaModel`'s construction and helpers (embed, history_latents, context, train,
-    trainable_*); its heads are the action vocabulary (:meth:`build_heads`), and it has no action
-    queries."""
+    Built by :class:`LaPlaModel`'s ``__init__`` (same seeds, same initial phi_hist; the ``codebook``
+    keyword reaches :meth:`build_heads`) and shares its helpers (embed, history_latents, context,
+    train, trainable_*); its heads are the action vocabulary, and it has no action queries."""
 
     action_queries = False
-
-    def __init__(
-        self,
-        backbone,
-        tokenizer,
-        prior,
-        params,
-        future_steps: int,
-        history_steps: int,
-        n_visual: int,
-        dt: float,
-        codebook: np.ndarray,
-    ):
-        # LaPla's shared parts, built as LaPla builds them (same seeds, same initial phi_hist);
-        # no action queries
-        super().__init__(
-            backbone, tokenizer, prior, params, future_steps, history_steps, n_visual, dt, codebook=codebook
-        )
 
     def build_heads(self, prior, params, d: int, wide: int, codebook: np.ndarray) -> None:
         """The action vocabulary: the codebook, and its K new token rows in the backbone."""
