@@ -145,3 +145,39 @@ def test_aggregate():
     assert tuple(agg) == metrics.AGGREGATE_KEYS
     with pytest.raises(ValueError, match="no scenario rows"):
         metrics.aggregate([], None)
+
+
+def test_every_metric_round_trips_through_the_shard_csv(tmp_path):
+    """summarize's row is every registered metric; the shard's CSV keeps their columns in
+    registration order and read_rows gives the values back with their types."""
+    from lapla.closed_loop import shard
+
+    rows = [
+        metrics.summarize(steps_of(101, contact_at=60, kind="side"), route_m=64.0, warmup_steps=20, dt=0.1),
+        metrics.summarize(steps_of(101), route_m=64.0, warmup_steps=20, dt=0.1),
+    ]
+    assert list(rows[0]) == ["route_m", *metrics.COLUMNS]
+    cols = list(shard.COLUMNS)
+    assert cols[cols.index("route_m") + 1 : cols.index("route_m") + 1 + len(metrics.COLUMNS)] == list(metrics.COLUMNS)
+    shard.write_rows(
+        [{"planner": "p", "scenario": f"s{i}", "map": "S", **r} for i, r in enumerate(rows)], tmp_path / "s.csv"
+    )
+    back = shard.read_rows(tmp_path / "s.csv")
+    for r, b in zip(rows, back, strict=True):
+        assert {k: b[k] for k in metrics.COLUMNS} == pytest.approx({k: r[k] for k in metrics.COLUMNS})
+        assert all(type(b[m.name]) is m.kind for m in metrics.METRICS if m.of is not None and r[m.name] is not None)
+    assert metrics.aggregate(back, None) == pytest.approx(metrics.aggregate(rows, None))
+
+
+def test_a_registered_metric_reaches_the_row_and_the_aggregate(monkeypatch):
+    """Adding a closed-loop metric is one decorated function."""
+    monkeypatch.setattr(metrics, "METRICS", list(metrics.METRICS))
+
+    @metrics.metric(bool, "hard_stop_rate", "rate")
+    def hard_stop(e: metrics.Episode) -> bool:
+        return bool((e.jerk > 50).any())
+
+    stop = metrics.summarize(steps_of(101, stall_after=60), route_m=200.0, warmup_steps=20, dt=0.1)
+    clean = metrics.summarize(steps_of(101), route_m=200.0, warmup_steps=20, dt=0.1)
+    assert stop["hard_stop"] and not clean["hard_stop"]
+    assert metrics.aggregate([stop, clean], None)["hard_stop_rate"] == 50.0

@@ -23,6 +23,10 @@ fault, so nothing here reads them).
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass
+
 import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon
@@ -106,77 +110,182 @@ def derivatives(speed: np.ndarray, yaw: np.ndarray, dt: float) -> tuple[np.ndarr
     return acc, jerk, yaw_rate
 
 
+@dataclass(frozen=True)
+class Metric:
+    """One closed-loop metric: its per-scenario value ``of(episode)`` (a column of scenarios.csv,
+    of type ``kind``) and, when ``aggregate`` names it, its aggregate over a row's scenarios:
+    ``rate`` (100 x the mean of a flag, %) or ``mean``. ``of = None``: an aggregate the runtime
+    measures itself (planner FPS)."""
+
+    name: str
+    of: Callable[[Episode], object] | None
+    kind: type = float
+    aggregate: str | None = None
+    over: str = "mean"  # rate | mean
+
+
+METRICS: list[Metric] = []  # in scenarios.csv's column order
+
+
+def metric(kind: type = float, aggregate: str | None = None, over: str = "mean", name: str | None = None):
+    """Register a per-scenario metric: a function of an :class:`Episode`, its column named
+    ``name`` or, by default, as the function.
+    Adding a closed-loop metric is one such function: :func:`summarize` computes it, the shard's
+    CSV gets its column, :func:`aggregate` (so metrics.json and MLflow) its aggregate."""
+
+    def register(fn):
+        METRICS.append(Metric(name or fn.__name__, fn, kind, aggregate, over))
+        return fn
+
+    return register
+
+
+class Episode:
+    """One scenario's per-step arrays (see :class:`~lapla.closed_loop.runtime.Rollout`: ``t``,
+    ``x``, ``y``, ``yaw``, ``speed``, ``progress`` (route arc length), ``on_route``, ``contact``
+    (None / front / side / rear), ``offroad``) and what the metrics share: the at-fault contact
+    and off-road masks, and the scored window, from the warm-up's end to the first incident
+    (steps at and after it do not count)."""
+
+    def __init__(self, steps: dict, route_m: float, warmup_steps: int, dt: float):
+        self.steps, self.route_m, self.warmup_steps = steps, float(route_m), warmup_steps
+        self.n = len(steps["t"])
+        self.contacts = steps["contact"]
+        self.fault = np.array([c in ("front", "side") for c in self.contacts], bool)
+        self.rear = np.array([c == "rear" for c in self.contacts], bool)
+        self.off = np.asarray(steps["offroad"], bool)
+        incident = self.fault | self.off
+        first = int(np.argmax(incident)) if incident.any() else self.n
+        self.end = max(first, warmup_steps + 1)
+        self.window = slice(warmup_steps, self.end)
+        self.speed = np.asarray(steps["speed"], np.float64)
+        yaw = np.unwrap(np.asarray(steps["yaw"], np.float64))
+        _, jerk, yaw_rate = derivatives(self.speed, yaw, dt)
+        self.jerk = np.abs(jerk[self.window])
+        self.lateral_acceleration = np.abs(self.speed * yaw_rate)[self.window]
+
+    def time_of(self, mask: np.ndarray) -> float | None:
+        return float(self.steps["t"][int(np.argmax(mask))]) if mask.any() else None
+
+    @functools.cached_property
+    def progress_m(self) -> float:
+        """The running maximum of the on-route arc length over the scored window."""
+        prog = np.asarray(self.steps["progress"], np.float64)
+        on = np.asarray(self.steps["on_route"], bool)
+        end, warmup = self.end, self.warmup_steps
+        start_s = prog[min(warmup, self.n - 1)]
+        counted = np.where(on[:end], prog[:end], -np.inf)
+        reached = max(start_s, float(np.max(counted[warmup:end], initial=start_s)))
+        return max(0.0, reached - start_s)
+
+
+@metric(bool, "success_rate", "rate")
+def success(e: Episode) -> bool:
+    """SR: no at-fault collision and no off-road."""
+    return bool(not e.fault.any() and not e.off.any())
+
+
+@metric(bool, "fault_collision_rate", "rate")
+def fault_collision(e: Episode) -> bool:
+    return bool(e.fault.any())
+
+
+@metric(str, name="contact")  # (contact() is the box test)
+def contact_kind(e: Episode) -> str | None:
+    """The first at-fault contact: front or side."""
+    return next((c for c in e.contacts if c in ("front", "side")), None)
+
+
+@metric()
+def fault_collision_t(e: Episode) -> float | None:
+    return e.time_of(e.fault)
+
+
+@metric(bool)
+def rear_ended(e: Episode) -> bool:
+    return bool(e.rear.any())
+
+
+@metric(bool, "offroad_rate", "rate")
+def offroad(e: Episode) -> bool:
+    return bool(e.off.any())
+
+
+@metric()
+def offroad_t(e: Episode) -> float | None:
+    return e.time_of(e.off)
+
+
+@metric()
+def progress_m(e: Episode) -> float:
+    return e.progress_m
+
+
+@metric(float, "route_completion", "mean")
+def route_completion(e: Episode) -> float:
+    """RC: progress over the route's length, %, capped at 100."""
+    return float(min(100.0, 100.0 * e.progress_m / e.route_m))
+
+
+METRICS.append(Metric("planner_fps", None, float, "planner_fps"))  # measured by the runtime (aggregate's argument)
+
+
+@metric(bool)
+def finished(e: Episode) -> bool:
+    return bool(e.progress_m >= e.route_m - FINISH_TOLERANCE_M)
+
+
+@metric(float, "jerk", "mean")
+def jerk(e: Episode) -> float:
+    """Mean absolute longitudinal jerk over the scored window, m/s^3."""
+    return float(e.jerk.mean()) if e.jerk.size else 0.0
+
+
+@metric()
+def jerk_max(e: Episode) -> float:
+    return float(e.jerk.max()) if e.jerk.size else 0.0
+
+
+@metric(float, "lateral_acceleration", "mean")
+def lateral_acceleration(e: Episode) -> float:
+    """Mean absolute lateral acceleration (speed x yaw rate) over the scored window, m/s^2."""
+    a = e.lateral_acceleration
+    return float(a.mean()) if a.size else 0.0
+
+
+@metric()
+def lateral_acceleration_max(e: Episode) -> float:
+    a = e.lateral_acceleration
+    return float(a.max()) if a.size else 0.0
+
+
+@metric()
+def mean_speed(e: Episode) -> float:
+    return float(e.speed[e.window].mean()) if e.end > e.warmup_steps else 0.0
+
+
+COLUMNS = tuple(m.name for m in METRICS if m.of is not None)  # the per-scenario metric columns
+AGGREGATE_KEYS = tuple(m.aggregate for m in METRICS if m.aggregate)
+
+
 def summarize(steps: dict, route_m: float, warmup_steps: int, dt: float) -> dict:
-    """One scenario's metrics from its per-step arrays (see :class:`~lapla.closed_loop.runtime.Rollout`):
-    ``t``, ``x``, ``y``, ``yaw``, ``speed``, ``progress`` (route arc length), ``on_route``,
-    ``contact`` (None / front / side / rear), ``offroad``."""
-    n = len(steps["t"])
-    contacts = steps["contact"]
-    fc = np.array([c in ("front", "side") for c in contacts], bool)
-    rear = np.array([c == "rear" for c in contacts], bool)
-    offroad = np.asarray(steps["offroad"], bool)
-    incident = fc | offroad
-    first = int(np.argmax(incident)) if incident.any() else n  # steps >= first do not count
-    end = max(first, warmup_steps + 1)
-
-    # progress: the running maximum of the on-route arc length, from the warm-up's end to the first incident
-    prog = np.asarray(steps["progress"], np.float64)
-    on = np.asarray(steps["on_route"], bool)
-    start_s = prog[min(warmup_steps, n - 1)]
-    counted = np.where(on[:end], prog[:end], -np.inf)
-    reached = max(start_s, float(np.max(counted[warmup_steps:end], initial=start_s)))
-    progress = max(0.0, reached - start_s)
-
-    speed = np.asarray(steps["speed"], np.float64)
-    yaw = np.unwrap(np.asarray(steps["yaw"], np.float64))
-    acc, jerk, yaw_rate = derivatives(speed, yaw, dt)
-    window = slice(warmup_steps, end)
-    j, a_lat = np.abs(jerk[window]), np.abs(speed * yaw_rate)[window]
-    time_of = lambda mask: float(steps["t"][int(np.argmax(mask))]) if mask.any() else None  # noqa: E731
-    contact_kind = next((c for c in contacts if c in ("front", "side")), None)
-    return {
-        "fault_collision": bool(fc.any()),
-        "fault_collision_t": time_of(fc),
-        "contact": contact_kind,
-        "rear_ended": bool(rear.any()),
-        "offroad": bool(offroad.any()),
-        "offroad_t": time_of(offroad),
-        "progress_m": progress,
-        "route_m": float(route_m),
-        "route_completion": float(min(100.0, 100.0 * progress / route_m)),
-        "finished": bool(progress >= route_m - FINISH_TOLERANCE_M),
-        "success": bool(not fc.any() and not offroad.any()),
-        "jerk": float(j.mean()) if j.size else 0.0,
-        "jerk_max": float(j.max()) if j.size else 0.0,
-        "lateral_acceleration": float(a_lat.mean()) if a_lat.size else 0.0,
-        "lateral_acceleration_max": float(a_lat.max()) if a_lat.size else 0.0,
-        "mean_speed": float(speed[window].mean()) if end > warmup_steps else 0.0,
-    }
-
-
-AGGREGATE_KEYS = (
-    "success_rate",
-    "fault_collision_rate",
-    "offroad_rate",
-    "route_completion",
-    "planner_fps",
-    "jerk",
-    "lateral_acceleration",
-)
+    """One scenario's row of metrics (every registered :class:`Metric`) from its per-step arrays."""
+    episode = Episode(steps, route_m, warmup_steps, dt)
+    return {"route_m": float(route_m)} | {m.name: m.of(episode) for m in METRICS if m.of is not None}
 
 
 def aggregate(rows: list[dict], planner_fps: float | None) -> dict:
-    """The aggregate of per-scenario rows: rates in % of scenarios, RC the mean %, comfort the
-    mean over scenarios, FPS as measured by the runtime (None for the expert)."""
+    """The aggregate of per-scenario rows: rates in % of scenarios, means over scenarios (RC,
+    comfort), FPS as measured by the runtime (None for the expert)."""
     if not rows:
         raise ValueError("no scenario rows to aggregate")
-    mean = lambda key: float(np.mean([float(r[key]) for r in rows]))  # noqa: E731
-    return {
-        "success_rate": 100.0 * mean("success"),
-        "fault_collision_rate": 100.0 * mean("fault_collision"),
-        "offroad_rate": 100.0 * mean("offroad"),
-        "route_completion": mean("route_completion"),
-        "planner_fps": planner_fps,
-        "jerk": mean("jerk"),
-        "lateral_acceleration": mean("lateral_acceleration"),
-    }
+    out = {}
+    for m in METRICS:
+        if m.aggregate is None:
+            continue
+        if m.of is None:
+            out[m.aggregate] = planner_fps
+            continue
+        mean = float(np.mean([float(r[m.name]) for r in rows]))
+        out[m.aggregate] = 100.0 * mean if m.over == "rate" else mean
+    return out

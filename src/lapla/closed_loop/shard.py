@@ -18,38 +18,15 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from lapla.closed_loop import metrics
 from lapla.closed_loop import scenarios as scenario_file
 from lapla.closed_loop.runtime import SIM_DT, PlannerLink, RuntimeSettings, camera_map_arg, planner_layout, run_scenario
 from lapla.config.eval_closed import EXPERT
 
-COLUMNS = (
-    "planner",
-    "scenario",
-    "map",
-    "map_seed",
-    "traffic_density",
-    "duration_s",
-    "route_m",
-    "success",
-    "fault_collision",
-    "contact",
-    "fault_collision_t",
-    "rear_ended",
-    "offroad",
-    "offroad_t",
-    "progress_m",
-    "route_completion",
-    "finished",
-    "jerk",
-    "jerk_max",
-    "lateral_acceleration",
-    "lateral_acceleration_max",
-    "mean_speed",
-    "ended",
-    "handover_t",
-    "drives",
-    "planner_fps",
-    "wall_s",
+COLUMNS = (  # scenarios.csv: the scenario, its metrics (lapla.closed_loop.metrics.METRICS), the run
+    *("planner", "scenario", "map", "map_seed", "traffic_density", "duration_s", "route_m"),
+    *metrics.COLUMNS,
+    *("ended", "handover_t", "drives", "planner_fps", "wall_s"),
 )
 
 
@@ -232,8 +209,8 @@ def write_rows(rows: list[dict], path: Path) -> None:
 
 def read_rows(path: Path) -> list[dict]:
     """Rows of a scenarios.csv with their types back (bools, floats, None for empty cells)."""
-    bools = {"success", "fault_collision", "rear_ended", "offroad", "finished"}
-    text = {"planner", "scenario", "map", "contact", "ended"}
+    bools = {m.name for m in metrics.METRICS if m.kind is bool}
+    text = {"planner", "scenario", "map", "ended"} | {m.name for m in metrics.METRICS if m.kind is str}
     out = []
     with open(path, newline="") as f:
         for raw in csv.DictReader(f):
