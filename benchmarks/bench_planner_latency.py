@@ -100,16 +100,7 @@ def build_prior(tmp: Path, layout, pr) -> str:
     from lapla.prior.rvq_vae import PriorConfig, ResidualVQVAE
 
     torch.manual_seed(0)
-    cfg = PriorConfig(
-        codebook_sizes=tuple(pr.codebook_sizes),
-        history_window=pr.history_window,
-        hidden_dim=pr.hidden_dim,
-        latent_dim=pr.latent_dim,
-        kmeans_init=False,
-        history_steps=layout.history_steps,
-        future_steps=layout.future_steps,
-        dt=layout.dt,
-    )
+    cfg = PriorConfig.from_params(pr, layout.history_steps, layout.future_steps, layout.dt, kmeans_init=False)
     save_prior(ResidualVQVAE(cfg), tmp / "prior")
     export_frozen(tmp / "prior", tmp / "prior_frozen")
     return str(tmp / "prior_frozen")

@@ -111,11 +111,10 @@ def prior_step(pr, layout, seed: int):
     import torch
 
     from lapla.prior.features import features_from_poses
-    from lapla.prior.rvq_vae import ResidualVQVAE
-    from lapla.prior.train import prior_config
+    from lapla.prior.rvq_vae import PriorConfig, ResidualVQVAE
 
     torch.manual_seed(seed)
-    model = ResidualVQVAE(prior_config(pr, layout.history_steps, layout.future_steps, layout.dt)).train()
+    model = ResidualVQVAE(PriorConfig.from_params(pr, layout.history_steps, layout.future_steps, layout.dt)).train()
     opt = torch.optim.AdamW(model.parameters(), lr=pr.train.lr)
     g = torch.Generator().manual_seed(seed)
     windows = torch.cumsum(torch.randn(4096, layout.history_steps + layout.future_steps + 1, 3, generator=g), dim=1)

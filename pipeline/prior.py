@@ -22,6 +22,7 @@ def main() -> int:
     from lapla.io import atomic_file
     from lapla.prior import train
     from lapla.prior.frozen import save_prior
+    from lapla.prior.rvq_vae import PriorConfig
     from lapla.tracking import lightning_logger, stage_run
 
     lay = extract.layout
@@ -35,7 +36,7 @@ def main() -> int:
         mlflow.log_params(
             {"prior.corpus.train_windows": len(corpus.train), "prior.corpus.val_windows": len(corpus.val)}
         )
-        config = train.prior_config(params, lay.history_steps, lay.future_steps, lay.dt)
+        config = PriorConfig.from_params(params, lay.history_steps, lay.future_steps, lay.dt)
         logger = lightning_logger(run)  # async + buffered: a tracking outage never stops training
         module, final = train.fit_prior(config, corpus, params.train, base.seed, logger=logger)
         save_prior(module.model, params.output)

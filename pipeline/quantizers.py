@@ -29,6 +29,7 @@ def fit(method: str, size_index: int, base, extract, prior, params) -> tuple[dic
 
     from lapla.data.sources.bicycle import spiral_trajectory
     from lapla.prior import train
+    from lapla.prior.rvq_vae import PriorConfig
 
     torch.set_num_threads(1)
     lay = extract.layout
@@ -43,7 +44,7 @@ def fit(method: str, size_index: int, base, extract, prior, params) -> tuple[dic
         )
         recon = train.reconstruct_poses_kdisk(codebook, spiral.numpy())
     else:
-        config = train.prior_config(
+        config = PriorConfig.from_params(
             prior,
             lay.history_steps,
             lay.future_steps,

@@ -17,10 +17,9 @@ from conftest import PARAMS_PATH, REPO, repo_params, write_params
 from lapla.cli import main
 from lapla.config import validate_section
 from lapla.data.sources.bicycle import iter_trajectories
-from lapla.prior import train
 from lapla.prior.features import features_from_poses, reconstruct_trajectories, windows_from_trajectory
 from lapla.prior.frozen import export_frozen, load_frozen, save_prior
-from lapla.prior.rvq_vae import ResidualVQVAE
+from lapla.prior.rvq_vae import PriorConfig, ResidualVQVAE
 
 PRIOR = validate_section("prior", repo_params()["prior"])
 LAYOUT = validate_section("extract", repo_params()["extract"]).layout
@@ -38,7 +37,7 @@ def frozen_prior(tmp_path_factory) -> Path:
     """A tiny prior (the repo's `prior` section, shrunk) with k-means-initialised, EMA-updated
     codebooks, saved and exported frozen."""
     root = tmp_path_factory.mktemp("cli-prior")
-    config = train.prior_config(
+    config = PriorConfig.from_params(
         PRIOR,
         LAYOUT.history_steps,
         LAYOUT.future_steps,

@@ -24,7 +24,7 @@ from lapla.prior import kdisk, report, train
 from lapla.prior.features import features_from_poses, waypoints_from_features, windows_from_trajectory
 from lapla.prior.frozen import PriorArtifactError, export_frozen, load_frozen, load_prior, save_prior
 from lapla.prior.module import evaluate
-from lapla.prior.rvq_vae import ResidualVQVAE, window_mean
+from lapla.prior.rvq_vae import PriorConfig, ResidualVQVAE, window_mean
 
 PRIOR = validate_section("prior", repo_params()["prior"])
 EXTRACT = validate_section("extract", repo_params()["extract"])
@@ -36,7 +36,7 @@ TINY = dict(codebook_sizes=(8, 8, 16, 16), hidden_dim=16, latent_dim=4)  # the r
 
 def tiny_config(**overrides):
     """PriorConfig from the repo's `prior` section and layout, shrunk (``TINY``)."""
-    return train.prior_config(PRIOR, P, F, LAYOUT.dt, **{**TINY, **overrides})
+    return PriorConfig.from_params(PRIOR, P, F, LAYOUT.dt, **{**TINY, **overrides})
 
 
 def bicycle_windows(count: int, seed: int) -> torch.Tensor:
@@ -80,7 +80,7 @@ def corpus() -> train.Corpus:
 def trained(corpus):
     """A prior with the repo's architecture trained for 20 steps: (module, final metrics, config)."""
     schedule = PRIOR.train.model_copy(update={"steps": 20, "batch_size": 64, "val_every": 20})
-    config = train.prior_config(PRIOR, P, F, LAYOUT.dt)
+    config = PriorConfig.from_params(PRIOR, P, F, LAYOUT.dt)
     module, final = train.fit_prior(config, corpus, schedule, seed=0)
     return module, final, config
 

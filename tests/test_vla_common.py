@@ -68,11 +68,16 @@ def corpus_rows(dt: float, n: int = 6, steps: int = 30) -> list[dict]:
 def write_prior(root: Path) -> Path:
     import torch
 
+    from lapla.config.prior import Params as PriorParams
     from lapla.prior.frozen import export_frozen, save_prior
     from lapla.prior.rvq_vae import PriorConfig, ResidualVQVAE
 
     torch.manual_seed(0)
-    model = ResidualVQVAE(PriorConfig(codebook_sizes=(8, 8), hidden_dim=16, latent_dim=4, kmeans_init=False))
+    model = ResidualVQVAE(
+        PriorConfig.from_params(
+            PriorParams(), 4, 6, 0.5, codebook_sizes=(8, 8), hidden_dim=16, latent_dim=4, kmeans_init=False
+        )
+    )
     save_prior(model, root / "prior")
     export_frozen(root / "prior", root / "prior_frozen")
     return root / "prior_frozen"

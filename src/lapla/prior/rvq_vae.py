@@ -21,7 +21,7 @@ accepts any continuous latent (the VLA feeds it predicted z, not codebook sums).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import torch
 from torch import nn
@@ -30,18 +30,32 @@ from vector_quantize_pytorch import ResidualVQ
 
 @dataclass
 class PriorConfig:
-    codebook_sizes: tuple[int, ...] = (64, 64, 128, 128)  # K_l, one per residual layer
-    history_window: int = 4  # omega
-    hidden_dim: int = 128
-    latent_dim: int = 16  # d_z, the decoder's input size
-    commitment_weight: float = 0.25  # beta
-    ema_decay: float = 0.95
-    kmeans_init: bool = True
-    dead_code_threshold: float = 0.05  # a code is dead below this share of the mean cluster size
-    history_steps: int = 4  # poses before the current one in a training window
-    future_steps: int = 6  # poses after it
-    dt: float = 0.5  # seconds between poses (the prior's sampling interval)
+    """The prior's architecture and training window, saved with the weights. Its defaults live in
+    one place, the params (the `prior` section's fields and extract.layout's window):
+    :meth:`from_params` builds it from them, :meth:`from_dict` from a saved artifact."""
+
+    codebook_sizes: tuple[int, ...]  # K_l, one per residual layer
+    history_window: int  # omega
+    hidden_dim: int
+    latent_dim: int  # d_z, the decoder's input size
+    commitment_weight: float  # beta
+    ema_decay: float
+    kmeans_init: bool
+    dead_code_threshold: float  # a code is dead below this share of the mean cluster size
+    history_steps: int  # poses before the current one in a training window
+    future_steps: int  # poses after it
+    dt: float  # seconds between poses (the prior's sampling interval)
     feature_scale: tuple[float, float, float] = field(default=(1.0, 1.0, 1.0))
+
+    @classmethod
+    def from_params(cls, params, history_steps: int, future_steps: int, dt: float, **overrides) -> PriorConfig:
+        """From a `prior` params section (every field of this config it has, by name), the
+        window, and overrides (the quantizer comparison's variants)."""
+        names = [f.name for f in fields(cls) if f.name in type(params).model_fields]
+        values = {name: getattr(params, name) for name in names}
+        values.update(history_steps=history_steps, future_steps=future_steps, dt=dt, **overrides)
+        values["codebook_sizes"] = tuple(values["codebook_sizes"])
+        return cls(**values)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -36,25 +36,6 @@ def load_corpus(
     return Corpus(train, val)
 
 
-def prior_config(params, history_steps: int, future_steps: int, dt: float, **overrides) -> PriorConfig:
-    """PriorConfig from the `prior` params section (and overrides for the comparison's variants)."""
-    fields = dict(
-        codebook_sizes=tuple(params.codebook_sizes),
-        history_window=params.history_window,
-        hidden_dim=params.hidden_dim,
-        latent_dim=params.latent_dim,
-        commitment_weight=params.commitment_weight,
-        ema_decay=params.ema_decay,
-        kmeans_init=params.kmeans_init,
-        dead_code_threshold=params.dead_code_threshold,
-        history_steps=history_steps,
-        future_steps=future_steps,
-        dt=dt,
-    )
-    fields.update(overrides)
-    return PriorConfig(**fields)
-
-
 def fit_prior(
     config: PriorConfig, corpus: Corpus, train, seed: int, logger=None, callbacks=()
 ) -> tuple[PriorModule, dict]:
