@@ -191,6 +191,163 @@ def _rig_frame(vec_world, yaw):
     return c * vec_world[0] + s * vec_world[1], -s * vec_world[0] + c * vec_world[1]
 
 
+STEP_KEYS = ("t", "x", "y", "yaw", "speed", "progress", "on_route", "contact", "offroad")
+
+
+class ScenarioRun:
+    """One scenario being driven: its env, maps, per-step record, timing and (with a planner)
+    the session on the server. :func:`run_scenario` calls the methods in the order of a step."""
+
+    def __init__(self, scenario, settings: RuntimeSettings, link: PlannerLink | None, session_id, warmup_s: float):
+        self.scenario, self.settings, self.link = scenario, settings, link
+        self.uuid = session_id or scenario.id
+        self.n_steps = int(round(scenario.duration_s * SIM_HZ))
+        self.warmup_s, self.warmup_steps = warmup_s, int(round(warmup_s * SIM_HZ))
+        self.every = settings.replan_every
+        self.timing = {"drive_s": [], "plan_s": [], "replan_s": [], "render_s": 0.0, "sim_s": 0.0, "score_s": 0.0}
+        self.steps = {k: [] for k in STEP_KEYS}
+        self.frames = []
+        self.controller = Controller(settings.gains, SIM_DT)
+        self.s_prev, self.last_sent, self.pending_s = 0.0, -1, 0.0
+        self.plan_xy, self.cand_xy, self.handover_t, self.command = None, [], None, ""
+        self.ended = "time"
+
+    def open(self, env) -> None:
+        """Reset the env on the scenario's seed; the drivable area and route it is scored on, the
+        ground map the cameras and GIF draw, the steps the cameras render at, the session."""
+        from lapla.data.sources.metadrive import ground_map
+
+        t0 = time.perf_counter()
+        settings, link = self.settings, self.link
+        self.env = env
+        env.reset(seed=self.scenario.map_seed)
+        self.policy = env.engine.get_policy(env.agent.id)
+        self.ground, polygons = ground_map(env, settings.lane_line_width) if (link or settings.gif) else (None, None)
+        if polygons is None:
+            polygons = [
+                np.asarray(lane.polygon, np.float64)[:, :2] for lane in env.current_map.road_network.get_all_lanes()
+            ]
+        self.drivable = metrics.Drivable(polygons)
+        self.route = metrics.Route(route_polyline(env))
+        self.timing["reset_s"] = time.perf_counter() - t0
+        self.topdown = None
+        if settings.gif:
+            from lapla.closed_loop.gif import TopDown
+
+            self.topdown = TopDown()
+        self.frame_steps = set()
+        if link is not None:  # the replanning steps, and the history frames before each
+            for k in range(self.warmup_steps - self.warmup_steps % self.every, self.n_steps + 1, self.every):
+                self.frame_steps.update(k - j * link.frame_offset_steps for j in range(link.layout.history_frames + 1))
+            link.client.start_session(
+                self.uuid, random_seed=self.scenario.seed, scene_id=self.scenario.id, cameras=link.cameras
+            )
+        ego = env.agent
+        self.length, self.width = float(ego.LENGTH), float(ego.WIDTH)
+        self.prev_speed, self.prev_yaw = float(ego.speed), float(ego.heading_theta)
+
+    def score(self, k: int) -> tuple[float, float, float, float, np.ndarray]:
+        """Record step k's ego state and score it (contact, off-road, progress); returns the ego's
+        x, y, yaw, speed and the traffic boxes within AGENT_RANGE_M."""
+        ts = time.perf_counter()
+        ego, steps = self.env.agent, self.steps
+        x, y = (float(v) for v in ego.position)
+        yaw, speed = float(ego.heading_theta), float(ego.speed)
+        traffic = traffic_boxes(self.env)
+        traffic = traffic[np.hypot(traffic[:, 0] - x, traffic[:, 1] - y) < AGENT_RANGE_M]
+        self.s_prev, dist = self.route.project((x, y), self.s_prev)
+        steps["t"].append(k * SIM_DT)
+        steps["x"].append(x), steps["y"].append(y), steps["yaw"].append(yaw), steps["speed"].append(speed)
+        steps["progress"].append(self.s_prev), steps["on_route"].append(dist < metrics.ROUTE_CORRIDOR_M)
+        steps["contact"].append(metrics.contact((x, y, yaw, self.length, self.width), traffic[:, :5]))
+        steps["offroad"].append(self.drivable.off_road(x, y, yaw, self.length, self.width))
+        self.timing["score_s"] += time.perf_counter() - ts
+        return x, y, yaw, speed, traffic
+
+    def submit_frames(self, k: int, pose: tuple[float, float, float], traffic: np.ndarray) -> None:
+        """Render the planner's cameras at step k and submit them."""
+        from lapla.data.images import encode_png
+
+        link = self.link
+        tr = time.perf_counter()
+        labels = link.rig.render(self.ground, pose, traffic[:, [0, 1, 2, 3, 4, 8]])
+        images = {n: encode_png(rgb) for n, rgb in zip(link.names, link.rig.colorize(labels))}
+        tc = time.perf_counter()
+        self.timing["render_s"] += tc - tr
+        link.client.submit_images(self.uuid, images, frame_start_us=k * 100_000, frame_end_us=k * 100_000)
+        self.pending_s += time.perf_counter() - tc
+
+    def replan(self, k: int, x: float, y: float, yaw: float, speed: float) -> None:
+        """Submit the egomotion since the last call and the route ahead, call ``drive``, and hand
+        a ready plan to the controller (AlpaSim's order of calls)."""
+        c, steps, t_us = self.link.client, self.steps, k * 100_000
+        tc = time.perf_counter()
+        ego = self.env.agent
+        yaw_rate = float(metrics.wrap(yaw - self.prev_yaw)) * SIM_HZ
+        vx, vy = _rig_frame(ego.velocity, yaw)
+        poses = [
+            (round(steps["t"][i] * 1e6), steps["x"][i], steps["y"][i], 0.0, steps["yaw"][i])
+            for i in range(max(0, self.last_sent), k + 1)
+        ]
+        c.submit_egomotion(
+            self.uuid,
+            poses=poses,
+            linear_velocity=(vx, vy, 0.0),
+            linear_acceleration=((speed - self.prev_speed) * SIM_HZ, speed * yaw_rate, 0.0),
+            angular_velocity=(0.0, 0.0, yaw_rate),
+        )
+        self.last_sent = k
+        anchor = route_anchor_point(ego, self.link.layout.route_anchor)
+        waypoints = route_waypoints(self.route, self.s_prev, (x, y, yaw), self.settings.route_ahead_m, anchor)
+        c.submit_route(self.uuid, waypoints_rig=waypoints, timestamp_us=t_us)
+        r = c.drive(self.uuid, time_now_us=t_us, time_query_us=t_us)
+        e2e = self.pending_s + time.perf_counter() - tc
+        self.pending_s = 0.0
+        if len(r.poses) >= 2:
+            self.controller.set_plan(r.poses)
+            self.plan_xy, self.cand_xy, self.command = r.poses[:, 1:3], [cd[:, 1:3] for cd in r.candidates], r.command
+            self.handover_t = k * SIM_DT if self.handover_t is None else self.handover_t
+            self.timing["drive_s"].append(r.latency_s), self.timing["plan_s"].append(r.plan_s)
+            self.timing["replan_s"].append(e2e)
+        elif self.handover_t is None and k * SIM_DT > self.warmup_s + self.settings.ready_grace_s:
+            raise RuntimeError(
+                f"{self.scenario.id}: the planner server is still not ready {k * SIM_DT:.1f} s into the scenario: "
+                f"{r.reason}"
+            )
+
+    def draw(self, k: int, pose: tuple[float, float, float], speed: float, traffic: np.ndarray) -> None:
+        self.frames.append(
+            self.topdown.draw(
+                self.ground,
+                (*pose, self.length, self.width),
+                traffic,
+                self.route.points,
+                self.plan_xy,
+                self.cand_xy,
+                f"{self.scenario.id} t={k * SIM_DT:4.1f}s v={speed:4.1f}m/s {self.command}",
+                self.steps["contact"][-1],
+                self.steps["offroad"][-1],
+            )
+        )
+
+    def step_sim(self) -> None:
+        """One 0.1 s simulator step; the ego's policy (IDM, or the handover of the plan) acts."""
+        tsim = time.perf_counter()
+        _, _, terminated, _, info = self.env.step([0.0, 0.0])
+        self.timing["sim_s"] += time.perf_counter() - tsim
+        if terminated:  # MetaDrive ends an episode at the destination or on hitting a building
+            self.ended = (
+                "destination" if info.get("arrive_dest") else "building" if info.get("crash_building") else "ended"
+            )
+
+    def rollout(self) -> Rollout:
+        summary = metrics.summarize(self.steps, self.scenario.route_m, self.warmup_steps, SIM_DT)
+        summary["ended"] = self.ended
+        summary["handover_t"] = self.handover_t
+        summary["drives"] = len(self.timing["drive_s"])
+        return Rollout(self.scenario.id, summary, self.steps, self.timing, self.frames)
+
+
 def run_scenario(
     scenario,
     settings: RuntimeSettings,
@@ -199,151 +356,31 @@ def run_scenario(
     warmup_s: float | None = None,
 ) -> Rollout:
     """Drive one scenario (the IDM expert when ``link`` is None) and score it."""
-    from lapla.data.images import encode_png
-    from lapla.data.sources.metadrive import ground_map
-
-    warmup_s = settings.warmup_s if warmup_s is None else warmup_s
-    n_steps = int(round(scenario.duration_s * SIM_HZ))
-    warmup_steps = int(round(warmup_s * SIM_HZ))
-    every = settings.replan_every
+    run = ScenarioRun(scenario, settings, link, session_id, settings.warmup_s if warmup_s is None else warmup_s)
     t0 = time.perf_counter()
-    env = make_env(scenario, n_steps)
-    timing = {
-        "drive_s": [],
-        "plan_s": [],
-        "replan_s": [],
-        "render_s": 0.0,
-        "sim_s": 0.0,
-        "score_s": 0.0,
-        "env_s": time.perf_counter() - t0,
-    }  # env_s: creating and closing the MetaDrive env
-    frames = []
+    env = make_env(scenario, run.n_steps)
+    run.timing["env_s"] = time.perf_counter() - t0  # creating and closing the MetaDrive env
     try:
-        t0 = time.perf_counter()
-        env.reset(seed=scenario.map_seed)
-        policy = env.engine.get_policy(env.agent.id)
-        ground, polygons = ground_map(env, settings.lane_line_width) if (link or settings.gif) else (None, None)
-        if polygons is None:
-            polygons = [
-                np.asarray(lane.polygon, np.float64)[:, :2] for lane in env.current_map.road_network.get_all_lanes()
-            ]
-        drivable = metrics.Drivable(polygons)
-        route = metrics.Route(route_polyline(env))
-        timing["reset_s"] = time.perf_counter() - t0
-        topdown = None
-        if settings.gif:
-            from lapla.closed_loop.gif import TopDown
-
-            topdown = TopDown()
-
-        controller = Controller(settings.gains, SIM_DT)
-        frame_steps = set()
-        if link is not None:
-            for k in range(warmup_steps - warmup_steps % every, n_steps + 1, every):
-                frame_steps.update(k - j * link.frame_offset_steps for j in range(link.layout.history_frames + 1))
-            link.client.start_session(
-                session_id or scenario.id, random_seed=scenario.seed, scene_id=scenario.id, cameras=link.cameras
-            )
-        steps = {k: [] for k in ("t", "x", "y", "yaw", "speed", "progress", "on_route", "contact", "offroad")}
-        s_prev, last_sent, pending_s = 0.0, -1, 0.0
-        plan_xy, cand_xy, handover_t, command = None, [], None, ""
-        ego = env.agent
-        length, width = float(ego.LENGTH), float(ego.WIDTH)
-        prev_speed, prev_yaw = float(ego.speed), float(ego.heading_theta)
-        ended = "time"
-        for k in range(n_steps + 1):
-            t_us = k * 100_000
-            ts = time.perf_counter()
-            x, y = (float(v) for v in ego.position)
-            yaw, speed = float(ego.heading_theta), float(ego.speed)
-            traffic = traffic_boxes(env)
-            traffic = traffic[np.hypot(traffic[:, 0] - x, traffic[:, 1] - y) < AGENT_RANGE_M]
-            s_prev, dist = route.project((x, y), s_prev)
-            steps["t"].append(k * SIM_DT)
-            steps["x"].append(x), steps["y"].append(y), steps["yaw"].append(yaw), steps["speed"].append(speed)
-            steps["progress"].append(s_prev), steps["on_route"].append(dist < metrics.ROUTE_CORRIDOR_M)
-            steps["contact"].append(metrics.contact((x, y, yaw, length, width), traffic[:, :5]))
-            steps["offroad"].append(drivable.off_road(x, y, yaw, length, width))
-            timing["score_s"] += time.perf_counter() - ts
-            if k == n_steps or ended != "time":
+        run.open(env)
+        for k in range(run.n_steps + 1):
+            x, y, yaw, speed, traffic = run.score(k)
+            if k == run.n_steps or run.ended != "time":
                 break
-
             if link is not None:
-                c = link.client
-                uuid = session_id or scenario.id
-                if k in frame_steps:
-                    tr = time.perf_counter()
-                    labels = link.rig.render(ground, (x, y, yaw), traffic[:, [0, 1, 2, 3, 4, 8]])
-                    images = {n: encode_png(rgb) for n, rgb in zip(link.names, link.rig.colorize(labels))}
-                    tc = time.perf_counter()
-                    timing["render_s"] += tc - tr
-                    c.submit_images(uuid, images, frame_start_us=t_us, frame_end_us=t_us)
-                    pending_s += time.perf_counter() - tc
-                if k % every == 0 and k >= warmup_steps:
-                    tc = time.perf_counter()
-                    lo = max(0, last_sent)
-                    yaw_rate = float(metrics.wrap(yaw - prev_yaw)) * SIM_HZ
-                    vx, vy = _rig_frame(ego.velocity, yaw)
-                    poses = [
-                        (round(steps["t"][i] * 1e6), steps["x"][i], steps["y"][i], 0.0, steps["yaw"][i])
-                        for i in range(lo, k + 1)
-                    ]
-                    c.submit_egomotion(
-                        uuid,
-                        poses=poses,
-                        linear_velocity=(vx, vy, 0.0),
-                        linear_acceleration=((speed - prev_speed) * SIM_HZ, speed * yaw_rate, 0.0),
-                        angular_velocity=(0.0, 0.0, yaw_rate),
-                    )
-                    last_sent = k
-                    anchor = route_anchor_point(ego, link.layout.route_anchor)
-                    waypoints = route_waypoints(route, s_prev, (x, y, yaw), settings.route_ahead_m, anchor)
-                    c.submit_route(uuid, waypoints_rig=waypoints, timestamp_us=t_us)
-                    r = c.drive(uuid, time_now_us=t_us, time_query_us=t_us)
-                    e2e = pending_s + time.perf_counter() - tc
-                    pending_s = 0.0
-                    if len(r.poses) >= 2:
-                        controller.set_plan(r.poses)
-                        plan_xy, cand_xy, command = r.poses[:, 1:3], [cd[:, 1:3] for cd in r.candidates], r.command
-                        handover_t = k * SIM_DT if handover_t is None else handover_t
-                        timing["drive_s"].append(r.latency_s), timing["plan_s"].append(r.plan_s)
-                        timing["replan_s"].append(e2e)
-                    elif handover_t is None and k * SIM_DT > warmup_s + settings.ready_grace_s:
-                        raise RuntimeError(
-                            f"{scenario.id}: the planner server is still not ready "
-                            f"{k * SIM_DT:.1f} s into the scenario: {r.reason}"
-                        )
-                policy.override = controller.act(t_us, (x, y, yaw), speed) if controller.plan is not None else None
-            if topdown is not None and k % settings.gif_every == 0:
-                frames.append(
-                    topdown.draw(
-                        ground,
-                        (x, y, yaw, length, width),
-                        traffic,
-                        route.points,
-                        plan_xy,
-                        cand_xy,
-                        f"{scenario.id} t={k * SIM_DT:4.1f}s v={speed:4.1f}m/s {command}",
-                        steps["contact"][-1],
-                        steps["offroad"][-1],
-                    )
-                )
-            prev_speed, prev_yaw = speed, yaw
-            tsim = time.perf_counter()
-            _, _, terminated, truncated, info = env.step([0.0, 0.0])  # the policy (IDM or the handover) acts
-            timing["sim_s"] += time.perf_counter() - tsim
-            if terminated:  # MetaDrive ends an episode at the destination or on hitting a building
-                ended = (
-                    "destination" if info.get("arrive_dest") else "building" if info.get("crash_building") else "ended"
-                )
+                if k in run.frame_steps:
+                    run.submit_frames(k, (x, y, yaw), traffic)
+                if k % run.every == 0 and k >= run.warmup_steps:
+                    run.replan(k, x, y, yaw, speed)
+                plan = run.controller.plan is not None
+                run.policy.override = run.controller.act(k * 100_000, (x, y, yaw), speed) if plan else None
+            if run.topdown is not None and k % settings.gif_every == 0:
+                run.draw(k, (x, y, yaw), speed, traffic)
+            run.prev_speed, run.prev_yaw = speed, yaw
+            run.step_sim()
         if link is not None:
-            link.client.close_session(session_id or scenario.id)
+            link.client.close_session(run.uuid)
     finally:
         t0 = time.perf_counter()
         env.close()
-        timing["env_s"] += time.perf_counter() - t0
-    summary = metrics.summarize(steps, scenario.route_m, warmup_steps, SIM_DT)
-    summary["ended"] = ended
-    summary["handover_t"] = handover_t
-    summary["drives"] = len(timing["drive_s"])
-    return Rollout(scenario.id, summary, steps, timing, frames)
+        run.timing["env_s"] += time.perf_counter() - t0
+    return run.rollout()
