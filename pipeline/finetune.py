@@ -97,29 +97,29 @@ def main(argv: list[str] | None = None) -> int:
         broadcast_object(run.info.run_id)
         logger = lightning_logger(run)  # async + buffered: a tracking outage never stops training
         result = fit_vla(params, layout, freeze.output, seed, logger=logger, accelerator=device)
-        counts = result["counts"]
+        counts = result.counts
         mlflow.log_params({f"vla.parameters.{k}": v for k, v in counts.items()})
-        if result["checkpoint_rejected"]:  # a last.ckpt that did not load safely was set aside
-            mlflow.set_tag("lapla.checkpoint.rejected", result["checkpoint_rejected"])
+        if result.checkpoint_rejected:  # a last.ckpt that did not load safely was set aside
+            mlflow.set_tag("lapla.checkpoint.rejected", result.checkpoint_rejected)
         metrics = {
             **camera_check(result, params, layout),
             "trainable_parameters": counts["trainable"],
             "backbone_parameters": counts["backbone"],
-            "train_seconds": result["train_seconds"],
-            "backbone_seconds": result["backbone_seconds"],
-            "global_step": result["global_step"],
-            "resumed": result["resumed"],
-            "world_size": result["world_size"],
+            "train_seconds": result.train_seconds,
+            "backbone_seconds": result.backbone_seconds,
+            "global_step": result.global_step,
+            "resumed": result.resumed,
+            "world_size": result.world_size,
         }
         if policy(params.variant).action_vocabulary:  # what each candidate action vocabulary costs by itself
             from lapla.vla.ar_tokens import fit_vocabulary, vocabulary_ade
 
             for corpus in ("prior", "frames"):
                 book = (
-                    result["model"].codebook.numpy()
+                    result.model.codebook.numpy()
                     if corpus == params.kdisk_corpus
                     else fit_vocabulary(
-                        result["train_enc"],
+                        result.train_enc,
                         params.kdisk_size,
                         seed,
                         corpus,
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
                         layout,
                     )
                 )
-                metrics[f"vocabulary/{corpus}/ade_val_m"] = vocabulary_ade(book, result["val_enc"])
+                metrics[f"vocabulary/{corpus}/ade_val_m"] = vocabulary_ade(book, result.val_enc)
         export_planner(result, params, layout, params.output, metrics)
         metrics["planner_mb"] = sum(p.stat().st_size for p in Path(params.output).rglob("*") if p.is_file()) / 2**20
         metrics["checkpoint_mb"] = (Path(params.checkpoints) / "last.ckpt").stat().st_size / 2**20

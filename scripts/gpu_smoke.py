@@ -129,13 +129,13 @@ def finetune(out: Path, device: str, steps: int = 6) -> dict:
         "strategy": Probe.strategy,
         "zero_stage": engine.zero_optimization_stage(),
         "bf16": bool(engine.bfloat16_enabled()),
-        "global_step": result["global_step"],
+        "global_step": result.global_step,
         "losses": Probe.losses,
         "seconds": seconds,
         "peak_memory_mb": torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None,
-        "val": {k: v for k, v in result["callback_metrics"].items() if k.startswith("val/")},
+        "val": {k: v for k, v in result.callback_metrics.items() if k.startswith("val/")},
         "camera_check": check,
-        "model_dtype_after": str(next(result["model"].parameters()).dtype),
+        "model_dtype_after": str(next(result.model.parameters()).dtype),
     }
     ok = (
         report["global_step"] == steps

@@ -357,7 +357,7 @@ def test_finetune_deepspeed_one_process(tmp_path, one_process_group):
         resumed = Record()
         result, params, messages = fit(strategy, resumed)
         assert any("resuming from" in m for m in messages), messages
-        assert result["resumed"] and result["global_step"] == steps
+        assert result.resumed and result.global_step == steps
         runs[strategy] = (killed, resumed, result, params)
 
     ds_killed, ds_resumed, ds, ds_params = runs["deepspeed"]
@@ -371,8 +371,8 @@ def test_finetune_deepspeed_one_process(tmp_path, one_process_group):
     allowed = [getattr(importlib.import_module(m), n) for m, n in (g.rsplit(".", 1) for g in unsafe)]
     with torch.serialization.safe_globals(allowed):  # allow-listed by name, then a weights-only load
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    assert set(ckpt["state_dict"]) == {f"model.{n}" for n in ds["model"].trainable_names()}
-    assert ckpt["lapla_config_hash"] == ds["config_hash"] and ckpt["global_step"] == steps
+    assert set(ckpt["state_dict"]) == {f"model.{n}" for n in ds.model.trainable_names()}
+    assert ckpt["lapla_config_hash"] == ds.config_hash and ckpt["global_step"] == steps
     (opt,) = ckpt["optimizer_states"]
     assert len(opt["zero_partitions"]) == 1
 
@@ -380,7 +380,7 @@ def test_finetune_deepspeed_one_process(tmp_path, one_process_group):
     assert len(ds_killed.losses) == len(ddp_killed.losses) == 3 and len(ds_resumed.losses) == steps - 2
     for a, b in ((ds_killed, ddp_killed), (ds_resumed, ddp_resumed)):
         assert max(abs(x - y) for x, y in zip(a.losses, b.losses)) < 1e-5, (a.losses, b.losses)
-    sa, sb = ds["model"].trainable_state_dict(), ddp["model"].trainable_state_dict()
+    sa, sb = ds.model.trainable_state_dict(), ddp.model.trainable_state_dict()
     assert set(sa) == set(sb)
     for k in sa:
         torch.testing.assert_close(sa[k], sb[k], rtol=1e-5, atol=1e-6, msg=k)

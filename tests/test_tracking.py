@@ -461,7 +461,7 @@ def test_training_survives_a_server_outage(tmp_path, team_server, monkeypatch):
         )
         events["trained"] = time.monotonic()
     restarter.join(120)
-    assert result["global_step"] == 12
+    assert result.global_step == 12
     assert events["killed"] < events["trained"] < events["back"]  # the whole rest of training ran during the outage
     assert logger._mlflow_client.resent > 0  # MLflow gave up on some batches; they were re-sent
     client = MlflowClient(team_server.url)

@@ -82,7 +82,7 @@ def env(tmp_path_factory):
     prior = write_prior(tmp)
     params = vla_params(tmp, data, variant="ar_tokens", kdisk_size=16, train={"steps": 4})
     result = fit_vla(params, layout, str(prior), 0, log=lambda *a: None)
-    batch = next(iter(result["datamodule"].train_dataloader()))
+    batch = next(iter(result.datamodule.train_dataloader()))
     return dict(tmp=tmp, layout=layout, data=data, params=params, result=result, batch=batch)
 
 
@@ -92,29 +92,29 @@ def _fresh(env):
     from lapla.vla.module import build_module
 
     result = env["result"]
-    backbone, tok = load_backbone(result["backbone_dir"])
+    backbone, tok = load_backbone(result.backbone_dir)
     return build_module(
         env["params"],
         env["layout"],
         backbone,
         tok,
-        result["prior"],
-        result["model"].seq.n_visual,
+        result.prior,
+        result.model.seq.n_visual,
         0,
-        codebook=result["model"].codebook.numpy(),
+        codebook=result.model.codebook.numpy(),
     )
 
 
 def test_fit_trains_the_action_vocabulary(env):
     result = env["result"]
-    model = result["model"]
-    assert result["global_step"] == 4
+    model = result.model
+    assert result.global_step == 4
     assert model.K == len(model.codebook) <= 16 and model.codebook.shape[1] == 3
     assert model.action_ids == list(range(model.base_vocab, model.base_vocab + model.K))
     emb = model.emu.get_input_embeddings()
     assert emb.num_embeddings == model.base_vocab + model.K == len(model.tokenizer)
-    assert result["counts"]["action_rows"] == 2 * model.K * model.emu.config.text_config.hidden_size
-    assert "val/l2_1s" in result["callback_metrics"]  # validation decodes greedily
+    assert result.counts["action_rows"] == 2 * model.K * model.emu.config.text_config.hidden_size
+    assert "val/l2_1s" in result.callback_metrics  # validation decodes greedily
 
 
 def test_loss_decreases_on_a_tiny_batch(env):
@@ -163,7 +163,7 @@ def test_new_rows_get_gradients_original_rows_do_not(env):
 
 
 def test_kv_cached_greedy_equals_uncached(env):
-    model, batch = env["result"]["model"], env["batch"]
+    model, batch = env["result"].model, env["batch"]
     model.eval()
     lengths = []
     hook = model.text_model.register_forward_pre_hook(
@@ -207,7 +207,7 @@ def test_planner_load_and_plan(env):
     trained = load_file(f"{params.output}/{TRAINED}")
     assert set(NEW_ROWS) <= set(trained)
     config = json.loads((env["tmp"] / "planner" / CONFIG).read_text())
-    assert np.allclose(config["extra"]["kdisk_codebook"], result["model"].codebook.numpy())
+    assert np.allclose(config["extra"]["kdisk_codebook"], result.model.codebook.numpy())
     planner = Planner.load(params.output)
     for n in NEW_ROWS:
         assert torch.equal(dict(planner.model.named_parameters())[n], trained[n])
@@ -220,11 +220,11 @@ def test_planner_load_and_plan(env):
     np.testing.assert_array_equal(out["plan"], out["candidates"][0])
     batch = planner.batch(obs)
     with torch.no_grad():
-        ref = result["model"](batch)
+        ref = result.model(batch)
     tokens = ref["tokens"][0].numpy()
-    assert set(tokens) <= set(result["model"].action_ids)
+    assert set(tokens) <= set(result.model.action_ids)
     np.testing.assert_allclose(out["candidates"], ref["candidates"][0].numpy(), atol=1e-5)
-    codes = tokens - result["model"].base_vocab
+    codes = tokens - result.model.base_vocab
     chain = decode_codes(codes[None], planner.model.codebook.numpy())[0]
     np.testing.assert_allclose(out["plan"][:, :2], chain[:, :2], atol=1e-5)  # the tokens' chain ...
     assert assert_headed_along_travel(out["plan"]) > 0  # ... headed along its direction of travel
@@ -237,7 +237,7 @@ def test_decoded_tokens_head_along_their_path(env):
 
     from lapla.vla.ar_tokens import ARTokensModel
 
-    model = env["result"]["model"]
+    model = env["result"].model
     model.eval()
     with torch.no_grad():
         cands = model(env["batch"])["candidates"]
@@ -275,12 +275,12 @@ def test_vocabularies_of_both_corpora_and_their_reconstruction_ade(env):
     ades = {}
     for name in ("prior", "frames"):
         for size in (2, 16):
-            book = fit_vocabulary(result["train_enc"], size, 0, name, corpus, env["layout"])
+            book = fit_vocabulary(result.train_enc, size, 0, name, corpus, env["layout"])
             assert book.ndim == 2 and book.shape[1] == 3 and 1 <= len(book) <= size
-            ades[name, size] = vocabulary_ade(book, result["val_enc"])
+            ades[name, size] = vocabulary_ade(book, result.val_enc)
             assert np.isfinite(ades[name, size]) and ades[name, size] >= 0
     assert ades["frames", 16] < ades["frames", 2] and ades["prior", 16] < ades["prior", 2]
     # the trained model's vocabulary is the configured corpus's (vla.kdisk_corpus, default prior)
     assert env["params"].kdisk_corpus == "prior"
-    book = fit_vocabulary(result["train_enc"], env["params"].kdisk_size, 0, "prior", corpus, env["layout"])
-    np.testing.assert_allclose(result["model"].codebook.numpy(), book, atol=1e-6)
+    book = fit_vocabulary(result.train_enc, env["params"].kdisk_size, 0, "prior", corpus, env["layout"])
+    np.testing.assert_allclose(result.model.codebook.numpy(), book, atol=1e-6)

@@ -96,3 +96,42 @@ def test_each_policy_builds_its_own_classes_and_plans(parts, variant):
     wrong = None if pol.action_vocabulary else codebook  # the codebook goes with the policy that has one
     with pytest.raises(ValueError, match="codebook"):
         build_model(params, layout, *load_backbone(parts["backbone_dir"]), prior, n_visual, codebook=wrong)
+
+
+def test_only_the_adapter_knows_the_backbones_attribute_paths():
+    """Every Emu3 attribute path lives in lapla.vla.emu3: the rest of the package calls the
+    adapter, so another backbone is one more adapter module (docstrings and comments may name
+    Emu3's parts; code may not)."""
+    import io
+    import re
+    import tokenize
+    from pathlib import Path
+
+    import lapla.vla
+
+    paths = re.compile(
+        r"\.model\.text_model|\.vqmodel|\.lm_head\s*=|get_image_tokens\(|[gs]et_input_embeddings\(|\.text_config\b"
+    )
+    text = {tokenize.STRING, tokenize.COMMENT, getattr(tokenize, "FSTRING_MIDDLE", tokenize.STRING)}  # 3.12+: f-strings
+    offenders = []
+    for f in sorted(Path(lapla.vla.__file__).parent.glob("*.py")):
+        if f.name == "emu3.py":
+            continue
+        code: dict[int, str] = {}
+        for tok in tokenize.generate_tokens(io.StringIO(f.read_text()).readline):
+            if tok.type not in text:
+                code[tok.start[0]] = code.get(tok.start[0], "") + tok.string
+        offenders += [f"{f.name}:{n}: {line}" for n, line in sorted(code.items()) if paths.search(line)]
+    assert not offenders, "backbone attribute paths outside the adapter:\n" + "\n".join(offenders)
+
+
+def test_the_adapter_is_found_from_the_model_or_the_checkpoint(tmp_path):
+    from lapla.vla import emu3
+    from lapla.vla.backbone import adapter, load_backbone
+
+    assert adapter("Emu3ForConditionalGeneration") is emu3
+    with pytest.raises(ValueError, match="no backbone adapter for 'LlavaForConditionalGeneration'.*ADAPTERS"):
+        adapter("LlavaForConditionalGeneration")
+    (tmp_path / "config.json").write_text('{"architectures": ["LlavaForConditionalGeneration"]}')
+    with pytest.raises(ValueError, match="no backbone adapter for 'LlavaForConditionalGeneration'"):
+        load_backbone(tmp_path)

@@ -63,7 +63,7 @@ class Kill(L.Callback):
 
 
 def _state(result):
-    return result["model"].trainable_state_dict()
+    return result.model.trainable_state_dict()
 
 
 def test_frozen_decoder_bitwise_unchanged(setup, trained):
@@ -71,11 +71,11 @@ def test_frozen_decoder_bitwise_unchanged(setup, trained):
 
     result, _, _ = trained
     fresh = load_frozen(setup[3]).state_dict()
-    after = result["prior"].state_dict()
+    after = result.prior.state_dict()
     assert set(fresh) == set(after)
     for k in fresh:  # decoder, encoder, codebooks (EMA buffers) and feature scale, bitwise
         assert torch.equal(fresh[k], after[k]), k
-    assert result["global_step"] == STEPS
+    assert result.global_step == STEPS
     assert any("f_dec" in k for k in fresh)
 
 
@@ -84,13 +84,13 @@ def test_checkpoint_holds_only_trained_tensors(trained):
 
     result, params, _ = trained
     ckpt = torch.load(f"{params.checkpoints}/{LAST}", map_location="cpu", weights_only=True)
-    names = {f"model.{n}" for n in result["model"].trainable_names()}
+    names = {f"model.{n}" for n in result.model.trainable_names()}
     assert set(ckpt["state_dict"]) == names
-    assert ckpt["lapla_config_hash"] == result["config_hash"]
+    assert ckpt["lapla_config_hash"] == result.config_hash
     assert ckpt["lapla_config"]["vla"]["variant"] == "M3"
     assert ckpt["optimizer_states"]
     trained_numel = sum(v.numel() for v in ckpt["state_dict"].values())
-    assert trained_numel == result["counts"]["trainable"] < result["counts"]["backbone"] / 4
+    assert trained_numel == result.counts["trainable"] < result.counts["backbone"] / 4
 
 
 def test_resume_after_kill_equals_uninterrupted(setup, trained):
@@ -98,14 +98,14 @@ def test_resume_after_kill_equals_uninterrupted(setup, trained):
         _fit(setup, "b", callbacks=[Kill()])
     resumed, _, messages = _fit(setup, "b")
     assert any("resuming from" in m for m in messages), messages
-    assert resumed["resumed"] and resumed["global_step"] == STEPS
+    assert resumed.resumed and resumed.global_step == STEPS
     a, b = _state(trained[0]), _state(resumed)
     assert set(a) == set(b)
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=k)
     # a changed config does not resume: it says so and starts fresh
     again, _, messages = _fit(setup, "b", smooth_l1_beta=0.25)
-    assert any("starting fresh" in m for m in messages) and not again["resumed"]
+    assert any("starting fresh" in m for m in messages) and not again.resumed
 
 
 class _Bomb:
@@ -133,7 +133,7 @@ def test_a_planted_or_truncated_last_ckpt_is_set_aside(setup, trained, tmp_path,
         lines = [m for m in messages if "rejected" in m]
         assert len(lines) == 1 and str(last) in lines[0] and "\n" not in lines[0], messages
         assert "weights_only=False" not in lines[0]
-        assert not fresh["resumed"] and fresh["checkpoint_rejected"] == f"{last}.rejected"
+        assert not fresh.resumed and fresh.checkpoint_rejected == f"{last}.rejected"
         assert Path(f"{last}.rejected").is_file() and last.is_file()  # set aside; the fresh run wrote its own
         assert json.loads(last.with_suffix(".json").read_text())["global_step"] == STEPS
     assert not (tmp_path / "EXECUTED").exists()
@@ -156,7 +156,7 @@ def test_planner_export_load_and_plan(setup, trained):
     # the loaded planner reproduces the trained model's candidates
     batch = planner.batch(obs)
     with torch.no_grad():
-        ref = result["model"](batch)["candidates"][0].numpy()
+        ref = result.model(batch)["candidates"][0].numpy()
     np.testing.assert_allclose(out["candidates"], ref, atol=1e-5)
     assert any(np.allclose(out["plan"], c) for c in out["candidates"])  # medoid: a real candidate
     with pytest.raises(ValueError, match="images"):
@@ -233,10 +233,10 @@ def test_planner_tokenises_each_view_once(setup, trained):
 @pytest.mark.parametrize("variant", ["M1", "M2", "M3_no_vqa"])
 def test_variants_train(setup, variant):
     result, params, _ = _fit(setup, variant, variant=variant, train={"steps": 2})
-    names = result["model"].trainable_names()
-    assert result["global_step"] == 2
+    names = result.model.trainable_names()
+    assert result.global_step == 2
     if variant == "M1":
-        assert any(n.startswith("head.") for n in names) and result["model"].prior is None
+        assert any(n.startswith("head.") for n in names) and result.model.prior is None
     if variant == "M2":
         assert any(n.startswith("decoder.") for n in names)
     if variant == "M3_no_vqa":

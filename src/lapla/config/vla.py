@@ -8,11 +8,8 @@ from pydantic import Field, model_validator
 
 from lapla.config import KeyValueError, NonNegInt, PosInt, Section
 from lapla.data.route import ROUTE_POINTS
+from lapla.vla.emu3 import LORA_TARGETS  # the backbone adapter's attribute paths
 from lapla.vla.policies import VARIANTS, policy
-
-# LoRA on the language model's attention projections only (a plain q/k/v/o list would also hit
-# the image tokenizer's attention block, whose projections share those names).
-LORA_TARGETS = r".*text_model\.layers\.\d+\.self_attn\.(q_proj|k_proj|v_proj|o_proj)"
 
 
 class BackboneParams(Section):

@@ -34,15 +34,13 @@ LM-head rows.
 
 from __future__ import annotations
 
-import inspect
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from transformers.models.emu3.modeling_emu3 import Emu3TextModel
 
 from lapla.prior import kdisk
+from lapla.vla.backbone import adapter
 from lapla.vla.heads import with_heading
 from lapla.vla.model import LaPlaModel
 from lapla.vla.sequence import IGNORE
@@ -183,7 +181,8 @@ def install_action_vocabulary(backbone, tokenizer, k: int, seed: int) -> list[in
     """Adds K action tokens to ``tokenizer`` (ids V..V+K-1, V the embedding's rows; reserved filler
     tokens first when the tokenizer is shorter than the embedding) and resizes the backbone's
     embedding and LM head by K trainable rows. Returns the action token ids."""
-    emb = backbone.get_input_embeddings()
+    kind = adapter(backbone)
+    emb = kind.input_embeddings(backbone)
     if isinstance(emb, ExtendedEmbedding):
         raise ValueError("the backbone already has action tokens: build ar_tokens on a freshly loaded backbone")
     v = emb.num_embeddings
@@ -196,16 +195,10 @@ def install_action_vocabulary(backbone, tokenizer, k: int, seed: int) -> list[in
             f"(tokenizer of {len(tokenizer)} tokens)"
         )
     g = torch.Generator().manual_seed(seed)
-    head = backbone.lm_head
-    backbone.set_input_embeddings(ExtendedEmbedding(emb, _new_rows(emb.weight, k, g)))
-    backbone.lm_head = ExtendedLMHead(head, _new_rows(head.weight, k, g))
-    backbone.config.text_config.vocab_size = v + k
-    backbone.model.text_model.vocab_size = v + k
+    head = kind.lm_head(backbone)
+    embedding = ExtendedEmbedding(emb, _new_rows(emb.weight, k, g))
+    kind.extend_vocabulary(backbone, embedding, ExtendedLMHead(head, _new_rows(head.weight, k, g)), v + k)
     return ids
-
-
-# transformers 5 renamed the forward's ``past_key_values`` to ``cache`` (the old name warns until 5.40)
-_CACHE_KW = "cache" if "cache" in inspect.signature(Emu3TextModel.forward).parameters else "past_key_values"
 
 
 def _cache_of(output):
@@ -250,7 +243,7 @@ class ARTokensModel(LaPlaModel):
 
     def action_logits(self, h: torch.Tensor) -> torch.Tensor:
         """(..., d) states -> (..., K) logits of the action tokens (the constrained vocabulary)."""
-        return self.emu.lm_head.new(h)
+        return self.lm_head.new(h)
 
     def decode_codes(self, codes: torch.Tensor) -> torch.Tensor:
         """(B, T) codebook indices -> (B, 1, T, 3) waypoints chained from the current pose, headed
@@ -279,13 +272,13 @@ class ARTokensModel(LaPlaModel):
         pos = torch.cat([last[:, None], steps[None].expand(b, -1)], dim=1)  # B T
         hp = h.gather(1, pos[..., None].expand(-1, -1, h.shape[-1]))
         out = {
-            "action_logits": self.emu.lm_head(hp),
+            "action_logits": self.lm_head(hp),
             "action_labels": ids.masked_fill(~ok, IGNORE),
             "action_codes": codes,
         }
         if use_vqa:
             start = self.seq.prefix_length - 1  # the last action token predicts the first VQA token
-            out["vqa_logits"] = self.emu.lm_head(h[:, start : start + batch["vqa_ids"].shape[1]])
+            out["vqa_logits"] = self.lm_head(h[:, start : start + batch["vqa_ids"].shape[1]])
         return out
 
     # ------------------------------------------------------------------ inference
@@ -311,7 +304,9 @@ class ARTokensModel(LaPlaModel):
                 ids = (codes[-1] + self.base_vocab)[:, None]
                 mask = torch.cat([mask, torch.ones_like(ids)], dim=1)
                 if use_cache:
-                    out = tm(input_ids=ids, attention_mask=mask, use_cache=True, **{_CACHE_KW: cache})
+                    out = tm(
+                        input_ids=ids, attention_mask=mask, use_cache=True, **{adapter(self.emu).cache_keyword(): cache}
+                    )
                     cache = _cache_of(out)
                 else:
                     emb = torch.cat([emb, self.embed(ids)], dim=1)

@@ -16,6 +16,7 @@ after each row), embedded by the same embedding table as text.
 
 from __future__ import annotations
 
+import importlib
 import json
 import time
 from pathlib import Path
@@ -27,9 +28,25 @@ import torch.nn.functional as F
 from transformers import Emu3Config, Emu3ForConditionalGeneration
 
 from lapla.data.images import decode_image
+from lapla.vla import emu3
 from lapla.vla.tokenizer import load_tokenizer, train_tokenizer
 
 SPEC = "lapla_backbone.json"
+ADAPTERS = {emu3.ARCHITECTURE: "lapla.vla.emu3"}  # a backbone's class name -> its adapter module
+
+
+def adapter(backbone_or_architecture):
+    """The adapter module (the attribute paths, see :mod:`lapla.vla.emu3`) of a backbone model or
+    of an architecture name (a checkpoint's ``config.json`` ``architectures``)."""
+    name = backbone_or_architecture
+    if not isinstance(name, str):
+        name = type(name).__name__
+    if name not in ADAPTERS:
+        raise ValueError(
+            f"no backbone adapter for {name!r} (known: {sorted(ADAPTERS)}): write a module like "
+            "lapla.vla.emu3 and list it in lapla.vla.backbone.ADAPTERS"
+        )
+    return importlib.import_module(ADAPTERS[name])
 
 
 def tiny_config(params, tokenizer) -> Emu3Config:
@@ -79,7 +96,7 @@ def build_tiny(params, texts: list[str], pixels: torch.Tensor | None, log=print)
     model = Emu3ForConditionalGeneration(tiny_config(params, tokenizer))
     if pixels is not None and params.vq_pretrain_steps:
         stats = pretrain_image_tokenizer(
-            model.model.vqmodel,
+            emu3.image_tokenizer(model),
             pixels,
             params.vq_pretrain_steps,
             params.vq_pretrain_batch,
@@ -184,7 +201,10 @@ def load_backbone(path: str | Path):
     """(Emu3ForConditionalGeneration, tokenizer) from a local directory: the saved tiny backbone
     or a real Emu3 checkpoint. Never downloads; every parameter frozen, eval mode."""
     path = str(path)
-    model = Emu3ForConditionalGeneration.from_pretrained(path, local_files_only=True, dtype=torch.float32)
+    config = Path(path) / "config.json"
+    architectures = json.loads(config.read_text()).get("architectures") if config.is_file() else None
+    kind = adapter(architectures[0] if architectures else emu3.ARCHITECTURE)
+    model = kind.model_class().from_pretrained(path, local_files_only=True, dtype=torch.float32)
     tokenizer = load_tokenizer(path)
     model.eval()
     for p in model.parameters():
@@ -195,13 +215,12 @@ def load_backbone(path: str | Path):
 @torch.no_grad()
 def visual_token_ids(model, pixels: torch.Tensor, chunk: int = 64) -> torch.Tensor:
     """(M, 3, S, S) pixels -> (M, rows * (cols + 1)) backbone-vocabulary ids (codes + EOL per row)."""
-    emu = model.model
-    weight = next(emu.vqmodel.parameters())  # on the model's device (a GPU/NPU after a device run)
+    kind = adapter(model)
+    weight = next(kind.image_tokenizer(model).parameters())  # on the model's device (a GPU/NPU after a device run)
     out = []
     for s in range(0, len(pixels), chunk):
         x = pixels[s : s + chunk].to(weight.device, weight.dtype)
-        sizes = torch.tensor([list(x.shape[-2:])] * len(x))
-        out.append(emu.get_image_tokens(x, sizes).view(len(x), -1).cpu())
+        out.append(kind.image_token_ids(model, x).cpu())
     return torch.cat(out).long()
 
 

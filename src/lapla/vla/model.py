@@ -18,6 +18,7 @@ import torch
 from peft import LoraConfig, inject_adapter_in_model
 from torch import nn
 
+from lapla.vla.backbone import adapter
 from lapla.vla.heads import MLP, Perturbation, waypoints
 from lapla.vla.sequence import SequenceLayout, instruction_table
 
@@ -34,7 +35,7 @@ def adapt_backbone(backbone, params):
     for p in backbone.parameters():
         p.requires_grad_(False)
     if params.tune == "full":
-        for p in [*backbone.model.text_model.parameters(), *backbone.lm_head.parameters()]:
+        for p in adapter(backbone).language_parameters(backbone):
             p.requires_grad_(True)
         return backbone
     lora = LoraConfig(
@@ -72,7 +73,7 @@ class LaPlaModel(nn.Module):
         self.T, self.P = future_steps, history_steps
         self.emu = adapt_backbone(backbone, params)
         self.tokenizer = tokenizer
-        d = backbone.config.text_config.hidden_size
+        d = adapter(backbone).hidden_size(backbone)
         wide = d * params.hidden_mult
         self.prior = prior if self.uses_prior else None
         if self.prior is not None:
@@ -111,10 +112,14 @@ class LaPlaModel(nn.Module):
     # ------------------------------------------------------------------ pieces
     @property
     def text_model(self):
-        return self.emu.model.text_model
+        return adapter(self.emu).text_model(self.emu)
+
+    @property
+    def lm_head(self):
+        return adapter(self.emu).lm_head(self.emu)
 
     def embed(self, ids: torch.Tensor) -> torch.Tensor:
-        return self.text_model.embed_tokens(ids)
+        return adapter(self.emu).input_embeddings(self.emu)(ids)
 
     def history_latents(self, hist_feat: torch.Tensor) -> torch.Tensor:
         """(B, P, 3) ego-history features -> (B, P, d_z) z_q from the frozen encoder + quantizer."""
@@ -176,7 +181,7 @@ class LaPlaModel(nn.Module):
             out["scores"] = self.phi_score(hq_heads.mean(1).detach())
         if use_vqa:
             start = self.seq.prefix_length - 1  # the last query predicts the first VQA token
-            out["vqa_logits"] = self.emu.lm_head(h[:, start : start + batch["vqa_ids"].shape[1]])
+            out["vqa_logits"] = self.lm_head(h[:, start : start + batch["vqa_ids"].shape[1]])
         return out
 
     # ------------------------------------------------------------------ state

@@ -17,6 +17,7 @@ import hashlib
 import json
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import lightning as L
@@ -392,6 +393,34 @@ def prepare_backbone(
     return model, tok, directory, json.loads(saved.read_text())
 
 
+@dataclass
+class FitResult:
+    """What :func:`fit_vla` trained, and what export (:func:`lapla.vla.planner.export_planner`),
+    the camera check and the stage's report read of it."""
+
+    model: torch.nn.Module  # the policy's model (lapla.vla.policies), trained
+    module: L.LightningModule
+    tokenizer: object  # the backbone's text tokenizer
+    backbone_dir: str  # the saved (tiny) backbone or the checkpoint it loaded
+    backbone_spec: dict
+    prior_path: str  # the frozen prior artifact
+    prior: object  # the loaded FrozenPrior
+    config: dict  # run_config: what a resumable checkpoint must match
+    config_hash: str
+    train_enc: object  # the encoded splits (lapla.vla.data.Encoded)
+    val_enc: object
+    val_rows: list  # the val frames as read (the camera check re-encodes them blanked)
+    datamodule: L.LightningDataModule
+    counts: dict  # parameter counts: backbone, trainable, lora, ...
+    train_seconds: float
+    backbone_seconds: float
+    resumed: bool  # a matching last.ckpt was resumed
+    checkpoint_rejected: str  # where a last.ckpt that did not load safely was set aside, or ""
+    global_step: int
+    world_size: int
+    callback_metrics: dict[str, float]
+
+
 def fit_vla(
     params,
     layout,
@@ -402,7 +431,7 @@ def fit_vla(
     log=print,
     max_steps: int | None = None,
     accelerator: str = "cpu",
-) -> dict:
+) -> FitResult:
     """Train (or resume) and return everything export and reporting need.
 
     ``accelerator``: cpu | cuda | npu. Launched externally (torchrun, DeepSpeed's launcher, SLURM;
@@ -499,29 +528,29 @@ def fit_vla(
     ckpt.save(trainer)
     if params.train.precision != "32-true":  # evaluation and export after training run in float32
         model.float()
-    return {
-        "model": model,
-        "module": module,
-        "tokenizer": tok,
-        "backbone_dir": bdir,
-        "backbone_spec": bspec,
-        "prior_path": prior_path,
-        "prior": prior,
-        "config": config,
-        "config_hash": chash,
-        "train_enc": train_enc,
-        "val_enc": val_enc,
-        "val_rows": val_rows,
-        "datamodule": dm,
-        "counts": counts,
-        "train_seconds": train_seconds,
-        "backbone_seconds": t_backbone,
-        "resumed": resume is not None,
-        "checkpoint_rejected": notes.get("checkpoint_rejected", ""),
-        "global_step": trainer.global_step,
-        "world_size": trainer.world_size,
-        "callback_metrics": {k: float(v) for k, v in trainer.callback_metrics.items()},
-    }
+    return FitResult(
+        model=model,
+        module=module,
+        tokenizer=tok,
+        backbone_dir=bdir,
+        backbone_spec=bspec,
+        prior_path=prior_path,
+        prior=prior,
+        config=config,
+        config_hash=chash,
+        train_enc=train_enc,
+        val_enc=val_enc,
+        val_rows=val_rows,
+        datamodule=dm,
+        counts=counts,
+        train_seconds=train_seconds,
+        backbone_seconds=t_backbone,
+        resumed=resume is not None,
+        checkpoint_rejected=notes.get("checkpoint_rejected", ""),
+        global_step=trainer.global_step,
+        world_size=trainer.world_size,
+        callback_metrics={k: float(v) for k, v in trainer.callback_metrics.items()},
+    )
 
 
 def _quiet(*_args, **_kwargs) -> None:
@@ -553,10 +582,10 @@ def camera_check(result: dict, params, layout) -> dict:
     must change and get worse if the model uses its cameras."""
     from lapla.vla.data import encode_rows
 
-    dm, model = result["datamodule"], result["model"]
+    dm, model = result.datamodule, result.model
     res, pred = evaluate(model, dm.val_dataloader(), layout.dt)
     blank = encode_rows(
-        result["val_rows"], model.emu, params.backbone.image_size, layout.history_steps, layout.future_steps, blank=True
+        result.val_rows, model.emu, params.backbone.image_size, layout.history_steps, layout.future_steps, blank=True
     )
     dm_blank = type(dm)(dm.train_enc, blank, dm.tok, params, dm.seed)
     res_b, pred_b = evaluate(model, dm_blank.val_dataloader(), layout.dt)

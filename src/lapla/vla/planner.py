@@ -63,23 +63,23 @@ def artifact_metrics(metrics: dict | None) -> dict:
 def export_planner(result: dict, params, layout, directory: str | Path, metrics: dict | None = None) -> dict:
     from lapla.prior.frozen import resolve
 
-    model = result["model"]
+    model = result.model
     with atomic_directory(directory) as tmp:
         save_file(model.trainable_state_dict(), str(tmp / TRAINED))
-        spec = dict(result["backbone_spec"])
+        spec = dict(result.backbone_spec)
         if spec.get("kind") == "tiny":
-            shutil.copytree(result["backbone_dir"], tmp / "backbone")
-        shutil.copytree(resolve(result["prior_path"]), tmp / "prior")
+            shutil.copytree(result.backbone_dir, tmp / "backbone")
+        shutil.copytree(resolve(result.prior_path), tmp / "prior")
         config = {
             "vla": params.model_dump(),
             "layout": json.loads(layout.to_json()),
             "sequence": model.seq.to_dict(),
             "n_visual": model.seq.n_visual,
-            "config_hash": result["config_hash"],
-            "prior_sha256": result["prior"].artifact_sha256,
+            "config_hash": result.config_hash,
+            "prior_sha256": result.prior.artifact_sha256,
             "backbone": spec,
             "metrics": artifact_metrics(metrics),
-            "parameters": result["counts"],
+            "parameters": result.counts,
             "extra": getattr(model, "export_extra", lambda: {})(),
         }
         (tmp / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True, default=str))
