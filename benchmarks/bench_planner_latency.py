@@ -146,8 +146,8 @@ def make_model(params, layout, backbone, tok, prior_path: str):
     """The planner's model on a private copy of ``backbone`` (LoRA and action rows are injected in
     place), in eval mode."""
     from lapla.prior.frozen import load_frozen
-    from lapla.vla.module import build_module
     from lapla.vla.policies import policy
+    from lapla.vla.train import build_module
 
     codebook = None
     if policy(params.variant).action_vocabulary:

@@ -163,7 +163,7 @@ def run(opts: Options) -> dict:
 
     from lapla.prior.frozen import load_frozen
     from lapla.vla.data import VLADataModule, encode_rows
-    from lapla.vla.module import build_module
+    from lapla.vla.train import build_module
 
     layout, pr, params = settings(opts.params, smoke=opts.smoke)
     t = params.train

@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         base, extract, freeze, params = (load_section(s) for s in ("base", "extract", "freeze", "vla"))
         params, stage = variant_params(params, args.variant)
         from lapla.launch import resolve_device
-        from lapla.vla.module import strategy_for
+        from lapla.vla.train import strategy_for
 
         device = resolve_device(base.device)
         strategy_for(params, device)
@@ -60,8 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     from lapla.data.shards import read_layout
     from lapla.io import atomic_file
     from lapla.tracking import lightning_logger, stage_run, tracking_uri
-    from lapla.vla.module import camera_check, fit_vla
     from lapla.vla.planner import export_planner
+    from lapla.vla.train import camera_check, fit_vla
 
     start = time.perf_counter()
     layout = read_layout(params.data)

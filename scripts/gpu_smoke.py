@@ -99,7 +99,7 @@ def finetune(out: Path, device: str, steps: int = 6) -> dict:
     from conftest import FrameFactory
     from test_vla_common import vla_params, write_dataset, write_prior
 
-    from lapla.vla.module import camera_check, fit_vla
+    from lapla.vla.train import camera_check, fit_vla
 
     factory = FrameFactory()
     data = write_dataset(out / "data", factory, n_train=16, n_val=4)
@@ -249,7 +249,7 @@ def plan() -> dict:
     from transformers import Emu3ForCausalLM
 
     from lapla.config import validate_section
-    from lapla.vla.module import strategy_for
+    from lapla.vla.train import strategy_for
 
     strategy = strategy_for(validate_section("vla", {"strategy": "deepspeed", "zero_stage": 2}), "cuda")
     mid = PRESETS["mid"]

@@ -92,7 +92,7 @@ def test_a_full_disk_while_writing_a_dataset_keeps_the_previous_one(dataset, tmp
 
 
 def test_a_full_disk_while_writing_a_checkpoint_keeps_the_last_one(tmp_path):
-    from lapla.vla.module import LAST, LastCheckpoint
+    from lapla.vla.train import LAST, LastCheckpoint
 
     last = tmp_path / LAST
     last.write_bytes(b"the previous checkpoint")

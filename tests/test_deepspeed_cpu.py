@@ -275,7 +275,7 @@ def test_strategy_for_deepspeed():
 
     from lapla.config import ParamsError, validate_section
     from lapla.distributed import DeepSpeedCPUStrategy
-    from lapla.vla.module import strategy_for
+    from lapla.vla.train import strategy_for
 
     params = validate_section("vla", {"strategy": "deepspeed"})
     assert params.zero_stage == 2
@@ -318,7 +318,7 @@ def test_finetune_deepspeed_one_process(tmp_path, one_process_group):
 
     from lapla.data.schema import Layout
     from lapla.distributed import DeepSpeedCPUStrategy
-    from lapla.vla.module import LAST, fit_vla
+    from lapla.vla.train import LAST, fit_vla
 
     layout = Layout(
         cameras=("CAM_A", "CAM_B"),

@@ -335,7 +335,7 @@ def test_ranks_from_the_environment(monkeypatch):
 def test_strategy_for_devices_and_backends(monkeypatch):
     from lightning.pytorch.strategies import DDPStrategy
 
-    from lapla.vla.module import strategy_for
+    from lapla.vla.train import strategy_for
 
     for k in ("LAPLA_LAUNCHER", "RANK", "WORLD_SIZE", "LOCAL_WORLD_SIZE", "LAPLA_DIST_BACKEND", "TORCHELASTIC_RUN_ID"):
         monkeypatch.delenv(k, raising=False)

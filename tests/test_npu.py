@@ -61,7 +61,7 @@ from lightning.pytorch.strategies import DeepSpeedStrategy, StrategyRegistry
 
 from lapla.distributed.npu import DeepSpeedNPUStrategy, NPUAccelerator, npu_available
 from lapla.config import validate_section
-from lapla.vla.module import strategy_for, trainer_accelerator
+from lapla.vla.train import strategy_for, trainer_accelerator
 
 out = {"available": npu_available(), "registered": "npu" in AcceleratorRegistry,
        "strategy_registered": "deepspeed_npu" in StrategyRegistry}

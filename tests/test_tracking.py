@@ -427,7 +427,7 @@ def test_training_survives_a_server_outage(tmp_path, team_server, monkeypatch):
 
     from lapla.config import validate_section
     from lapla.tracking import lightning_logger
-    from lapla.vla.module import fit_vla
+    from lapla.vla.train import fit_vla
 
     factory = FrameFactory()
     data, prior = write_dataset(tmp_path / "data", factory), write_prior(tmp_path)

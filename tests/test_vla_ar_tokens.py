@@ -55,10 +55,8 @@ def test_ar_tokens_round_trip():
 
 def test_ar_tokens_variant_is_supported():
     from lapla.config import validate_section
-    from lapla.vla.module import check_supported
 
     params = validate_section("vla", {"variant": "ar_tokens"})
-    check_supported(params)  # no longer refused
     assert params.num_candidates == 1 and params.uses_vqa
 
 
@@ -66,7 +64,7 @@ def test_ar_tokens_variant_is_supported():
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
     from lapla.data.schema import Layout
-    from lapla.vla.module import fit_vla
+    from lapla.vla.train import fit_vla
 
     tmp = tmp_path_factory.mktemp("vla_ar")
     layout = Layout(
@@ -89,7 +87,7 @@ def env(tmp_path_factory):
 def _fresh(env):
     """An untrained ar_tokens model + module on a freshly loaded backbone (the fixture's codebook)."""
     from lapla.vla.backbone import load_backbone
-    from lapla.vla.module import build_module
+    from lapla.vla.train import build_module
 
     result = env["result"]
     backbone, tok = load_backbone(result.backbone_dir)

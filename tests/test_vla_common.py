@@ -117,8 +117,8 @@ def tiny_planner(tmp: Path, factory, variant: str = "M3", **changes) -> Path:
     """Train (a few steps) and export a tiny planner on synthetic frames; returns its directory.
     Seconds on one core; for tests of everything downstream of the planner (serving, closed loop,
     registry)."""
-    from lapla.vla.module import fit_vla
     from lapla.vla.planner import export_planner
+    from lapla.vla.train import fit_vla
 
     tmp = Path(tmp)
     data = write_dataset(tmp / "data", factory)

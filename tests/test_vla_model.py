@@ -19,7 +19,7 @@ def env(tmp_path_factory):
     from lapla.data.schema import Layout
     from lapla.prior.frozen import load_frozen
     from lapla.vla.data import VLADataModule, encode_rows, read_rows
-    from lapla.vla.module import build_module, prepare_backbone
+    from lapla.vla.train import build_module, prepare_backbone
 
     tmp = tmp_path_factory.mktemp("vla_model")
     layout = Layout(
@@ -221,7 +221,7 @@ def test_heading_carries_no_gradient_and_leaves_the_loss_alone():
 def _variant(env, variant: str):
     """A fresh model of ``variant`` on a freshly loaded backbone (the fixture's prior and params)."""
     from lapla.vla.backbone import load_backbone
-    from lapla.vla.module import build_module
+    from lapla.vla.train import build_module
 
     if variant == "M3":
         return env["model"]
@@ -339,7 +339,7 @@ def test_params_validation_names_key_and_value():
 def env_default(env):
     """The embedded default's recipe: the whole language model tuned, N = 1, 8 route tokens."""
     from lapla.vla.backbone import load_backbone
-    from lapla.vla.module import build_module
+    from lapla.vla.train import build_module
 
     params = env["params"].model_copy(update={"tune": "full", "deterministic": True, "route_tokens": 8})
     backbone, tok = load_backbone(env["bdir"])  # a fresh copy: LoRA injection changes a backbone in place
@@ -391,7 +391,7 @@ def test_plan_follows_the_route_tokens_and_ignores_an_invalid_route(env_default)
 
 def test_route_tokens_zero_is_the_papers_sequence(env):
     from lapla.vla.backbone import load_backbone
-    from lapla.vla.module import build_module
+    from lapla.vla.train import build_module
 
     params = env["params"].model_copy(update={"route_tokens": 0})
     backbone, tok = load_backbone(env["bdir"])

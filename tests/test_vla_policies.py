@@ -45,7 +45,7 @@ def parts(tmp_path_factory):
     from lapla.prior.frozen import load_frozen
     from lapla.vla.backbone import load_backbone
     from lapla.vla.data import encode_rows, read_rows
-    from lapla.vla.module import prepare_backbone
+    from lapla.vla.train import prepare_backbone
 
     tmp = tmp_path_factory.mktemp("policies")
     factory = FrameFactory()
@@ -72,7 +72,7 @@ def test_each_policy_builds_its_own_classes_and_plans(parts, variant):
     from lapla.vla.backbone import load_backbone
     from lapla.vla.build import build_model, seed_all
     from lapla.vla.data import VLADataModule
-    from lapla.vla.module import build_module
+    from lapla.vla.train import build_module
 
     layout, prior = parts["layout"], parts["prior"]
     params = parts["params"].model_copy(update={"variant": variant, "deterministic": False})

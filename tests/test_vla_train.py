@@ -39,7 +39,7 @@ def setup(tmp_path_factory):
 
 
 def _fit(setup, name, callbacks=(), log=None, **changes):
-    from lapla.vla.module import fit_vla
+    from lapla.vla.train import fit_vla
 
     tmp, layout, data, prior = setup
     changes["train"] = {"steps": STEPS, **changes.get("train", {})}
@@ -80,7 +80,7 @@ def test_frozen_decoder_bitwise_unchanged(setup, trained):
 
 
 def test_checkpoint_holds_only_trained_tensors(trained):
-    from lapla.vla.module import LAST
+    from lapla.vla.train import LAST
 
     result, params, _ = trained
     ckpt = torch.load(f"{params.checkpoints}/{LAST}", map_location="cpu", weights_only=True)
@@ -118,7 +118,7 @@ def test_a_planted_or_truncated_last_ckpt_is_set_aside(setup, trained, tmp_path,
     line naming it, moved to last.ckpt.rejected, and the run starts fresh; nothing of it runs."""
     import json
 
-    from lapla.vla.module import LAST
+    from lapla.vla.train import LAST
 
     monkeypatch.chdir(tmp_path)
     result, params, _ = trained

@@ -3,7 +3,7 @@ need not import (loading the default planner in a fresh process took 15.6 s of C
 against 19.1 s with it, the mean of three each, on a 2-core AMD EPYC under load).
 
 :func:`build_model` builds the model class of the variant's policy (:mod:`lapla.vla.policies`);
-training wraps it in the policy's LightningModule (:func:`lapla.vla.module.build_module`), serving loads the trained
+training wraps it in the policy's LightningModule (:func:`lapla.vla.train.build_module`), serving loads the trained
 tensors into it (:meth:`lapla.vla.planner.Planner.load`)."""
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ A :class:`Policy` names the model class a variant builds, the LightningModule th
 the facts the rest of the pipeline asks of a variant (how many candidates it plans, whether it has
 the VQA suffix, whether it needs an action vocabulary, how its rows are labelled). Nothing else
 compares variant names: ``config/vla.py`` validates ``vla.variant`` against :data:`POLICIES`,
-:func:`lapla.vla.build.build_model` and :func:`lapla.vla.module.build_module` build what the policy
+:func:`lapla.vla.build.build_model` and :func:`lapla.vla.train.build_module` build what the policy
 names, the reports label rows with :meth:`Policy.label`.
 
 This module imports nothing heavy: the classes are named ``"module:Class"`` and imported when a
