@@ -17,7 +17,7 @@ stages:
       - base.seed
       - extract
     outs:
-      - data/extract:
+      - ${extract.output}:
           persist: true
     metrics:
       - reports/extract/metrics.json:
@@ -54,13 +54,13 @@ stages:
       - src/lapla/config/__init__.py
       - src/lapla/config/extract.py
       - src/lapla/config/prior.py
-      - data/extract/trajectories
+      - ${prior.corpus}
     params:
       - base.seed
       - extract.layout
       - prior
     outs:
-      - models/prior:
+      - ${prior.output}:
           persist: true
     metrics:
       - reports/prior/metrics.json:
@@ -97,7 +97,7 @@ stages:
       - src/lapla/config/extract.py
       - src/lapla/config/prior.py
       - src/lapla/config/quantizers.py
-      - data/extract/trajectories
+      - ${prior.corpus}
     params:
       - base.seed
       - extract.layout
@@ -154,12 +154,12 @@ stages:
       - src/lapla/config/__init__.py
       - src/lapla/config/freeze.py
       - src/lapla/config/prior.py
-      - models/prior
+      - ${prior.output}
     params:
       - prior.output
       - freeze
     outs:
-      - models/prior_frozen:
+      - ${freeze.output}:
           persist: true
     metrics:
       - reports/freeze/metrics.json:
@@ -195,17 +195,17 @@ stages:
       - src/lapla/config/extract.py
       - src/lapla/config/freeze.py
       - src/lapla/config/vla.py
-      - data/extract
-      - models/prior_frozen
+      - ${vla.data}
+      - ${freeze.output}
     params:
       - base
       - extract.layout
       - freeze.output
       - vla
     outs:
-      - models/finetune:
+      - ${vla.checkpoints}:
           persist: true
-      - models/planner:
+      - ${vla.output}:
           persist: true
     metrics:
       - reports/finetune/metrics.json:
@@ -241,17 +241,17 @@ stages:
       - src/lapla/config/extract.py
       - src/lapla/config/freeze.py
       - src/lapla/config/vla.py
-      - data/extract
-      - models/prior_frozen
+      - ${vla.data}
+      - ${freeze.output}
     params:
       - base
       - extract.layout
       - freeze.output
       - vla
     outs:
-      - models/finetune_ar_tokens:
+      - ${vla.checkpoints}_ar_tokens:
           persist: true
-      - models/planner_ar_tokens:
+      - ${vla.output}_ar_tokens:
           persist: true
     metrics:
       - reports/finetune_ar_tokens/metrics.json:
@@ -285,14 +285,14 @@ stages:
       - src/lapla/tracking/lineage.py
       - src/lapla/tracking/logger.py
       - src/lapla/tracking/pipeline.py
-      - data/extract
-      - models/planner
+      - ${extract.output}
+      - models/planner                # eval_open.planner (a literal: the param may be null, which DVC cannot interpolate)
     params:
       - base.seed
       - extract.output
       - eval_open
     metrics:
-      - reports/eval_open/metrics.json:
+      - ${eval_open.output}/metrics.json:
           persist: true
           cache: false
       - reports/eval_open/mlflow_run.json:
@@ -302,7 +302,7 @@ stages:
       - reports/eval_open/table.md:
           persist: true
           cache: false
-      - models/baselines:            # eval_open.baselines_output: constant_velocity/, ego_mlp/ (closed-loop rows)
+      - models/baselines:            # eval_open.baselines_output (a literal: it may be null): constant_velocity/, ego_mlp/ (closed-loop rows)
           persist: true
     plots:
       - reports/eval_open/bev:
@@ -381,7 +381,7 @@ stages:
     params:
       - eval_closed
     metrics:
-      - reports/eval_closed/metrics.json:
+      - ${eval_closed.output}/metrics.json:
           persist: true
           cache: false
       - reports/eval_closed/mlflow_run.json:
@@ -409,13 +409,13 @@ stages:
       - src/lapla/io.py
       - src/lapla/config/__init__.py
       - src/lapla/config/register.py
-      - models/planner
-      - reports/eval_open/metrics.json
-      - reports/eval_closed/metrics.json
+      - ${register.planner}
+      - ${register.eval_open}
+      - ${register.eval_closed}
     params:
       - register
     metrics:
-      - reports/register/candidate.json:
+      - ${register.output}/candidate.json:
           persist: true
           cache: false
       - reports/register/mlflow_run.json:
@@ -435,11 +435,11 @@ stages:
       - src/lapla/config/__init__.py
       - src/lapla/config/promote.py
       - src/lapla/config/register.py
-      - reports/register/candidate.json
+      - ${promote.candidate}
     params:
       - promote
     metrics:
-      - reports/register/decision.json:
+      - ${promote.decision}:
           persist: true
           cache: false
       - reports/promote/mlflow_run.json:

@@ -197,3 +197,33 @@ def test_walker_follows_lazy_imports_of_what_is_used(tmp_path):
         (pkg / name).write_text("")
     found = {p.relative_to(pkg).as_posix() for p in reached([pkg / "entry.py"], (tmp_path,), (pkg,))}
     assert found == {"__init__.py", "entry.py", "tools.py", "sub/__init__.py", "sub/lazy.py", "sub/relative.py"}
+
+
+# Paths dvc.yaml may spell out although params.yaml also holds them: params that may be null (DVC
+# cannot interpolate null), so the default stays a literal with a comment.
+NULLABLE_PATHS = {"models/planner": "eval_open.planner", "models/baselines": "eval_open.baselines_output"}
+
+
+def test_paths_the_params_hold_are_templated_in_dvc_yaml():
+    """A dep or out that a stage reads from its params is ``${section.key}`` in dvc.yaml, so a
+    changed path in params.yaml moves the stage's contract with it (one home per path)."""
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    values: dict[str, list[str]] = {}
+
+    def walk(node, prefix=""):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{prefix}.{k}" if prefix else k)
+        elif isinstance(node, str) and "/" in node:
+            values.setdefault(node, []).append(prefix)
+
+    walk(params)
+    literal = []
+    for name, stage in yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"].items():
+        stage = stage.get("do", stage)
+        for kind in ("deps", "outs", "metrics", "plots"):
+            for entry in stage.get(kind) or []:
+                path = entry if isinstance(entry, str) else next(iter(entry))
+                if path in values and path not in NULLABLE_PATHS:
+                    literal.append(f"{name} {kind}: {path} (params: {', '.join(values[path])})")
+    assert not literal, "dvc.yaml spells out paths that params.yaml holds; use ${...}:\n" + "\n".join(literal)
