@@ -36,6 +36,31 @@ def variant_params(params, variant: str | None):
     return validate_section("vla", raw), f"finetune_{variant}"
 
 
+def layout_mismatch(layout, expected, data: str) -> str:
+    """Why the extracted dataset does not fit ``extract.layout`` ("" when it does)."""
+    for key in ("history_frames", "history_steps", "future_steps", "dt"):
+        if getattr(layout, key) != getattr(expected, key):
+            found, wanted = getattr(layout, key), getattr(expected, key)
+            return f"{data} has {key} = {found}, extract.layout.{key} = {wanted}: re-run extract"
+    return ""
+
+
+def vocabulary_metrics(result, params, layout, seed: int) -> dict:
+    """ar_tokens: the val reconstruction ADE of the K-Disk vocabulary fitted on each corpus (the
+    trained one, and the one it was not trained with, fitted here)."""
+    from lapla.vla.ar_tokens import fit_vocabulary, vocabulary_ade
+
+    out = {}
+    for corpus in ("prior", "frames"):
+        if corpus == params.kdisk_corpus:
+            book = result.model.codebook.numpy()
+        else:
+            trajectories = str(Path(params.data) / "trajectories")
+            book = fit_vocabulary(result.train_enc, params.kdisk_size, seed, corpus, trajectories, layout)
+        out[f"vocabulary/{corpus}/ade_val_m"] = vocabulary_ade(book, result.val_enc)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
@@ -64,16 +89,11 @@ def main(argv: list[str] | None = None) -> int:
     from lapla.vla.train import camera_check, fit_vla
 
     start = time.perf_counter()
-    layout = read_layout(params.data)
-    lay = extract.layout
-    for key in ("history_frames", "history_steps", "future_steps", "dt"):
-        if getattr(layout, key) != getattr(lay, key):
-            print(
-                f"finetune: {params.data} has {key} = {getattr(layout, key)}, extract.layout.{key} = "
-                f"{getattr(lay, key)}: re-run extract",
-                file=sys.stderr,
-            )
-            return 2
+    layout, lay = read_layout(params.data), extract.layout
+    stale = layout_mismatch(layout, lay, params.data)
+    if stale:
+        print(f"finetune: {stale}", file=sys.stderr)
+        return 2
     reports = Path(base.reports_dir) / stage
     seed = base.seed if params.seed is None else params.seed  # vla.seed: seeds of one setting (dvc exp run -S)
     from lapla.distributed.env import broadcast_object, init_process_group, is_rank_zero
@@ -112,22 +132,7 @@ def main(argv: list[str] | None = None) -> int:
             "world_size": result.world_size,
         }
         if policy(params.variant).action_vocabulary:  # what each candidate action vocabulary costs by itself
-            from lapla.vla.ar_tokens import fit_vocabulary, vocabulary_ade
-
-            for corpus in ("prior", "frames"):
-                book = (
-                    result.model.codebook.numpy()
-                    if corpus == params.kdisk_corpus
-                    else fit_vocabulary(
-                        result.train_enc,
-                        params.kdisk_size,
-                        seed,
-                        corpus,
-                        str(Path(params.data) / "trajectories"),
-                        layout,
-                    )
-                )
-                metrics[f"vocabulary/{corpus}/ade_val_m"] = vocabulary_ade(book, result.val_enc)
+            metrics.update(vocabulary_metrics(result, params, layout, seed))
         export_planner(result, params, layout, params.output, metrics)
         metrics["planner_mb"] = sum(p.stat().st_size for p in Path(params.output).rglob("*") if p.is_file()) / 2**20
         metrics["checkpoint_mb"] = (Path(params.checkpoints) / "last.ckpt").stat().st_size / 2**20
