@@ -214,6 +214,39 @@ def version_intro(variant: str, digest: str, tags: dict, metrics: dict) -> str:
     )
 
 
+def version_record(digest: str, config: dict, evals: dict, lineage: dict | None, dvc_md5: str | None):
+    """(version tags, logged-model tags, metrics) of a planner artifact and its evaluations (None:
+    missing). The registration key hashes the artifact and what the evaluations scored, so the
+    same registration twice reuses the version."""
+    import hashlib
+
+    metrics: dict[str, float] = {}
+    tags = {
+        "lapla.artifact_digest": digest,
+        "lapla.prior_sha256": config["prior_sha256"],
+        "lapla.variant": config["vla"]["variant"],
+        "lapla.config_hash": config.get("config_hash", ""),
+        "lapla.dvc_md5": dvc_md5 or "unknown",
+        **(lineage or {}),
+    }
+    for kind, ev in evals.items():
+        if ev is None:
+            tags[f"lapla.{kind}"] = "missing"
+            continue
+        tags[f"lapla.{kind}"] = "present"
+        tags[f"lapla.{kind}.planner_digest"] = ev["planner_digest"]
+        if ev["run_id"]:
+            tags[f"lapla.{kind}.run_id"] = ev["run_id"]
+        metrics.update(ev["metrics"])
+    model_tags = {k: tags.pop(k) for k in list(tags) if k.startswith("dvc.deps.")}  # the model's data lineage
+    key_src = json.dumps(
+        {"digest": digest, "evals": {k: v and {"d": v["planner_digest"], "m": v["metrics"]} for k, v in evals.items()}},
+        sort_keys=True,
+    )
+    tags["lapla.registration_key"] = hashlib.sha256(key_src.encode()).hexdigest()
+    return tags, model_tags, metrics
+
+
 def register_planner(
     planner_dir: str | Path,
     eval_open: str | Path,
@@ -235,8 +268,6 @@ def register_planner(
     recorded as missing (``lapla.eval_<kind> = missing``; the gate refuses such a version); a
     registration with
     the same artifact and evaluations as an existing version reuses it."""
-    import hashlib
-
     from lapla.vla.planner import artifact_digest
 
     planner_dir = Path(planner_dir)
@@ -244,30 +275,7 @@ def register_planner(
     config = json.loads((planner_dir / "config.json").read_text())
     variant = config["vla"]["variant"]
     evals = {"eval_open": read_eval_open(eval_open, variant), "eval_closed": read_eval_closed(eval_closed)}
-    metrics: dict[str, float] = {}
-    tags = {
-        "lapla.artifact_digest": digest,
-        "lapla.prior_sha256": config["prior_sha256"],
-        "lapla.variant": variant,
-        "lapla.config_hash": config.get("config_hash", ""),
-        "lapla.dvc_md5": dvc_md5 or "unknown",
-        **(lineage or {}),
-    }
-    for kind, ev in evals.items():
-        if ev is None:
-            tags[f"lapla.{kind}"] = "missing"
-            continue
-        tags[f"lapla.{kind}"] = "present"
-        tags[f"lapla.{kind}.planner_digest"] = ev["planner_digest"]
-        if ev["run_id"]:
-            tags[f"lapla.{kind}.run_id"] = ev["run_id"]
-        metrics.update(ev["metrics"])
-    model_tags = {k: tags.pop(k) for k in list(tags) if k.startswith("dvc.deps.")}  # the model's data lineage
-    key_src = json.dumps(
-        {"digest": digest, "evals": {k: v and {"d": v["planner_digest"], "m": v["metrics"]} for k, v in evals.items()}},
-        sort_keys=True,
-    )
-    tags["lapla.registration_key"] = hashlib.sha256(key_src.encode()).hexdigest()
+    tags, model_tags, metrics = version_record(digest, config, evals, lineage, dvc_md5)
     client = MlflowClient()
     run = mlflow.active_run()
     if metrics:
