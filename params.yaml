@@ -120,7 +120,7 @@ vla:                               # the LaPla VLA fine-tuning (finetune stage);
     r: 8
     alpha: 16.0
   train:
-    steps: 2000
+    steps: 4000                    # 2000 before: at 4 seeds on the tuning set 4000 drives better at every seed (README)
     batch_size: 8
     lr: 0.005
     lora_lr: 0.002                 # tune: lora
