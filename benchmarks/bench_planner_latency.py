@@ -163,6 +163,8 @@ def export_planners(tmp: Path, params_file: str, smoke: bool = False, names=None
     """The tiny default's planners, exported as artifacts and loaded back with ``Planner.load``:
     {"dirs": {name: dir}, "planners": {name: Planner}, "layout", "params"}. Also used by the
     serving benchmark."""
+    from types import SimpleNamespace
+
     from lapla.prior.frozen import load_frozen
     from lapla.vla.backbone import save_backbone
     from lapla.vla.planner import Planner, export_planner
@@ -177,15 +179,15 @@ def export_planners(tmp: Path, params_file: str, smoke: bool = False, names=None
         if names is not None and name not in names:
             continue
         model = make_model(params, layout, backbone, tok, prior_path)
-        result = {
-            "model": model,
-            "backbone_spec": spec,
-            "backbone_dir": tmp / "backbone",
-            "prior_path": prior_path,
-            "prior": load_frozen(prior_path),
-            "config_hash": name,
-            "counts": model.parameter_counts(),
-        }
+        result = SimpleNamespace(  # what export_planner reads of a FitResult
+            model=model,
+            backbone_spec=spec,
+            backbone_dir=tmp / "backbone",
+            prior_path=prior_path,
+            prior=load_frozen(prior_path),
+            config_hash=name,
+            counts=model.parameter_counts(),
+        )
         export_planner(result, params, layout, tmp / name)
         dirs[name] = tmp / name
         planners[name] = Planner.load(tmp / name)

@@ -60,7 +60,9 @@ def artifact_metrics(metrics: dict | None) -> dict:
     return {k: v for k, v in (metrics or {}).items() if not (k.endswith("_seconds") or k == "resumed")}
 
 
-def export_planner(result: dict, params, layout, directory: str | Path, metrics: dict | None = None) -> dict:
+def export_planner(result, params, layout, directory: str | Path, metrics: dict | None = None) -> dict:
+    """Write the planner artifact of a trained model: ``result`` is a :class:`lapla.vla.train.FitResult`
+    (its model, backbone_dir and backbone_spec, prior_path and prior, config_hash, counts)."""
     from lapla.prior.frozen import resolve
 
     model = result.model
