@@ -113,6 +113,8 @@ stages:
     deps:
       - pipeline/quantization_report.py
       - src/lapla/prior/report.py
+      - src/lapla/config/quantizers.py
+      - src/lapla/config/prior.py
       - src/lapla/io.py
       - src/lapla/tracking/__init__.py
       - src/lapla/tracking/lineage.py

@@ -18,8 +18,8 @@ import sys
 from pathlib import Path
 
 from lapla.config import sections_or_exit
+from lapla.config.quantizers import METHODS
 
-METHODS = ("kdisk", "vq", "resvq", "resvq_hist")
 ITEMS = [(method, size) for method in METHODS for size in range(3)]
 
 

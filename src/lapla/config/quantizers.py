@@ -7,6 +7,10 @@ from pydantic import Field
 from lapla.config import PosInt, Section
 from lapla.config.prior import CodebookSize
 
+# The compared quantizers, in the table's order: K-Disk, flat VQ, residual VQ without and with the
+# history window (pipeline/quantizers.py fits each at three sizes; lapla.prior.report tabulates them).
+METHODS = ("kdisk", "vq", "resvq", "resvq_hist")
+
 
 class Params(Section):
     """The quantizer comparison (the paper's quantization table): every method at three sizes,

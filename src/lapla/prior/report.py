@@ -7,8 +7,10 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from lapla.config.quantizers import METHODS  # noqa: E402
+
 LABELS = {"kdisk": "K-Disk", "vq": "VQ", "resvq": "Res-VQ (w/o Hist)", "resvq_hist": "Res-VQ (w/ Hist)"}
-ORDER = ("kdisk", "vq", "resvq", "resvq_hist")
+ORDER = METHODS
 
 # The paper's numbers on nuScenes (ADE m, FDE m, usage %), keyed by method and size index.
 PAPER = {
