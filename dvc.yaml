@@ -134,6 +134,9 @@ stages:
           persist: true
           cache: false
     plots:
+      - reports/prior/quantization.png:
+          persist: true
+          cache: false
       - reports/prior/spiral.png:
           persist: true
           cache: false

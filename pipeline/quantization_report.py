@@ -1,7 +1,8 @@
 """DVC stage `quantization_report`: gather the quantizer matrix into the paper's table.
 
 Reads reports/quantizers/*/result.json; writes reports/prior/quantization.{md,json} and
-reports/prior/spiral.png, and logs them to MLflow.
+reports/prior/quantization.png (the table as an image) and reports/prior/spiral.png, and logs
+them to MLflow.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ def main() -> int:
             f.write(report.markdown(rows, note))
         with atomic_file(out / "quantization.json") as f:
             json.dump({"rows": rows, "ordering_holds": ordering}, f, indent=2)
+        report.table_figure(rows, str(out / "quantization.png"))
         report.spiral_figure(results, str(out / "spiral.png"))
         for r in rows:
             mlflow.log_metrics(
@@ -56,7 +58,7 @@ def main() -> int:
                     f"quantization/{r['key']}/usage": r["usage"],
                 }
             )
-        for name in ("quantization.md", "quantization.json", "spiral.png"):
+        for name in ("quantization.md", "quantization.json", "quantization.png", "spiral.png"):
             mlflow.log_artifact(str(out / name))
     print((out / "quantization.md").read_text())
     return 0

@@ -596,6 +596,12 @@ def test_spiral_figure_writes_a_png(tmp_path):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 5000
 
 
+def test_table_figure_writes_a_png(tmp_path):
+    path = tmp_path / "quantization.png"
+    report.table_figure(report.table_rows(fake_results()), str(path))
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 5000
+
+
 # ------------------------------------------------------------------ the freeze stage, end to end
 
 

@@ -84,3 +84,8 @@ def test_twelve_fits_over_two_processes_equal_fits_in_this_one(tmp_path, monkeyp
     assert ade == 12
     report = run(two, "quantization_report.py")
     assert "K-Disk" in report and (two / "reports" / "prior" / "quantization.json").is_file()
+    # the table is also an image, logged beside the markdown (what the run page shows inline)
+    assert (two / "reports" / "prior" / "quantization.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with sqlite3.connect(two / "mlflow.db") as db:
+        (artifact_uri,) = db.execute("SELECT artifact_uri FROM runs WHERE name = 'quantization_report'").fetchone()
+    assert (Path(artifact_uri.removeprefix("file://")) / "quantization.png").is_file()

@@ -72,6 +72,39 @@ def markdown(rows: list[dict], note: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def table_figure(rows: list[dict], path: str) -> None:
+    """The quantization table as an image (what MLflow's run page shows inline): ours beside the
+    paper's, best ADE per size in bold."""
+    header = ["Method", "Codebook size", "ADE (m)", "paper", "FDE (m)", "paper", "Usage (%)", "paper"]
+    cells = [
+        [r["method"], r["codebook_size"], f"{r['ade']:.4f}", f"{r['paper_ade']:.4f}", f"{r['fde']:.4f}"]
+        + [f"{r['paper_fde']:.4f}", f"{r['usage']:.2f}", f"{r['paper_usage']:.2f}"]
+        for r in rows
+    ]
+    best = {}
+    for i, r in enumerate(rows):
+        size = r["key"].rsplit("-", 1)[1]
+        if size not in best or r["ade"] < rows[best[size]]["ade"]:
+            best[size] = i
+    fig, ax = plt.subplots(figsize=(11, 0.42 * (len(rows) + 2)))
+    ax.axis("off")
+    table = ax.table(cellText=cells, colLabels=header, loc="center", cellLoc="center")
+    table.auto_set_font_size(False)
+    table.set_fontsize(9)
+    table.scale(1, 1.3)
+    for (row, col), cell in table.get_celld().items():
+        if row == 0:
+            cell.set_text_props(weight="bold")
+            cell.set_facecolor("#e8e8e8")
+        elif col in (3, 5, 7):
+            cell.set_text_props(color="#666666")  # the paper's nuScenes numbers
+        if row > 0 and col == 2 and row - 1 in best.values():
+            cell.set_text_props(weight="bold")
+    ax.set_title("Action quantization: held-out ADE / FDE / codebook usage (grey: the paper, nuScenes)", fontsize=10)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
 def ordering_holds(rows: list[dict]) -> dict[str, dict[str, bool]]:
     """The paper's ordering in ADE, per size: the whole chain Res-VQ+hist < Res-VQ < VQ < K-Disk,
     and its two claims apart: residual beats flat (Res-VQ < VQ < K-Disk), history helps
