@@ -86,12 +86,12 @@ def table_figure(rows: list[dict], path: str) -> None:
         size = r["key"].rsplit("-", 1)[1]
         if size not in best or r["ade"] < rows[best[size]]["ade"]:
             best[size] = i
-    fig, ax = plt.subplots(figsize=(11, 0.42 * (len(rows) + 2)))
+    fig, ax = plt.subplots(figsize=(11, 0.3 * (len(rows) + 2)))
     ax.axis("off")
-    table = ax.table(cellText=cells, colLabels=header, loc="center", cellLoc="center")
+    widths = [0.17, 0.17, 0.11, 0.11, 0.11, 0.11, 0.11, 0.11]  # the labels need the room
+    table = ax.table(cellText=cells, colLabels=header, colWidths=widths, bbox=[0, 0, 1, 1], cellLoc="center")
     table.auto_set_font_size(False)
     table.set_fontsize(9)
-    table.scale(1, 1.3)
     for (row, col), cell in table.get_celld().items():
         if row == 0:
             cell.set_text_props(weight="bold")
