@@ -48,6 +48,7 @@ HEADLINE_COLUMNS = (
     ["attributes.`Version`"] + [f"metrics.`{m}`" for m in HEADLINE_METRICS] + [f"params.`{p}`" for p in HEADLINE_PARAMS]
 )
 VIEW_KEY = "lapla-headline"
+WORKFLOW_TYPE = "machine_learning"  # the UI's "Model training" mode (its URL param ``workflowType``)
 VIEW_TAG = f"mlflow.sharedViewState.{VIEW_KEY}"  # the tag prefix MLflow 3.18's runs page reads saved views from
 VIEW_NAME = "lapla headline"
 
@@ -89,8 +90,11 @@ def write_headline_view(store: Path, experiment_id: str) -> None:
 
 
 def runs_url(base_url: str, experiment_id: str) -> str:
-    """The experiment's runs table with the saved headline view."""
-    return f"{base_url}/#/experiments/{experiment_id}/runs?viewStateShareKey={VIEW_KEY}"
+    """The experiment's runs table with the saved headline view, in the UI's "Model training" mode:
+    MLflow 3.18's UI keeps one workflow mode for every page (GenAI by default, in the browser's local
+    storage) and takes ``workflowType`` from the URL first; in GenAI mode a run's page sits under
+    "Evaluations" and the side bar lists traces and judges."""
+    return f"{base_url}/#/experiments/{experiment_id}/runs?viewStateShareKey={VIEW_KEY}&workflowType={WORKFLOW_TYPE}"
 
 
 def start_server(store: Path, host: str, port: int, log=None) -> subprocess.Popen:

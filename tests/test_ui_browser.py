@@ -318,6 +318,9 @@ def test_printed_url_opens_the_runs_table_with_the_headline_columns(ui_page, ser
         commit = store["parents"][name]["commit"][:6]
         wait_for_cells(ui_page, index, commit, f"{exp['sr']:g}", f"{exp['l2']:g}")
     assert "Send your first trace" not in ui_page.find_element(By.TAG_NAME, "body").text  # not the GenAI overview
+    # the UI's "Model training" mode (workflowType in the URL): its side bar, not the GenAI one's traces and judges
+    side_bar = wait_for(ui_page, "nav, aside", "Runs", "Models", "Model registry")
+    assert "Judges" not in side_bar and "Evaluation runs" not in side_bar, side_bar
     screenshot(ui_page, tmp_path, "runs")
 
 
