@@ -10,7 +10,6 @@ import matplotlib.pyplot as plt  # noqa: E402
 from lapla.config.quantizers import METHODS  # noqa: E402
 
 LABELS = {"kdisk": "K-Disk", "vq": "VQ", "resvq": "Res-VQ (w/o Hist)", "resvq_hist": "Res-VQ (w/ Hist)"}
-ORDER = METHODS
 
 # The paper's numbers on nuScenes (ADE m, FDE m, usage %), keyed by method and size index.
 PAPER = {
@@ -35,7 +34,7 @@ def size_label(sizes: list[int]) -> str:
 
 def table_rows(results: list[dict]) -> list[dict]:
     rows = []
-    for r in sorted(results, key=lambda r: (ORDER.index(r["method"]), r["size_index"])):
+    for r in sorted(results, key=lambda r: (METHODS.index(r["method"]), r["size_index"])):
         paper = PAPER[(r["method"], r["size_index"])]
         m = r["metrics"]
         rows.append(
@@ -124,7 +123,7 @@ def ordering_holds(rows: list[dict]) -> dict[str, dict[str, bool]]:
 def spiral_figure(results: list[dict], path: str) -> None:
     """Reconstruction of the kinematic-bicycle spiral by each variant (the paper's figure)."""
     fig, axes = plt.subplots(1, 4, figsize=(16, 4.4), sharex=True, sharey=True)
-    for ax, method in zip(axes, ORDER):
+    for ax, method in zip(axes, METHODS):
         entries = sorted((r for r in results if r["method"] == method), key=lambda r: r["size_index"])
         if not entries:
             continue
