@@ -163,23 +163,18 @@ def _torchrun(root: Path, *modes: str) -> dict:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """DDP in one launch, ZeRO-2 and ZeRO-3 in another (both launched on first use)."""
+    """DDP, ZeRO-2 and ZeRO-3 one after the other in one launch (on first use): each worker's
+    imports (torch, Lightning, DeepSpeed) cost more than its three trainings. DDP goes first, so it
+    runs before DeepSpeed has touched the process group."""
     root = tmp_path_factory.mktemp("deepspeed_cpu")
     cache: dict[str, dict] = {}
 
     def get(mode: str) -> dict:
-        if mode not in cache:
-            cache.update(
-                _torchrun(
-                    root / "ddp" if mode == "ddp" else root / "zero",
-                    *(["ddp"] if mode == "ddp" else ["zero2", "zero3"]),
-                )
-            )
+        if not cache:
+            cache.update(_torchrun(root, "ddp", "zero2", "zero3"))
         return cache[mode]
 
-    (root / "ddp").mkdir()
-    (root / "zero").mkdir()
-    get.extensions = [root / "ddp" / "torch_extensions", root / "zero" / "torch_extensions"]
+    get.extensions = [root / "torch_extensions"]
     return get
 
 
