@@ -3,7 +3,7 @@ SHELL := /bin/bash
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
-STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | sha256sum | cut -c1-12)
+STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml scripts/install.sh | sha256sum | cut -c1-12)
 # Debian packages the Python wheels need at run time (OpenCV's GL and GLib libraries).
 DEBIAN_PACKAGES := libgl1 libglib2.0-0
 # Debian packages only the tests need: the browser test of `make ui` (tests/test_ui_browser.py) drives
@@ -33,7 +33,7 @@ system-deps:
 test-system-deps:
 	$(call apt_install,$(TEST_DEBIAN_PACKAGES))
 
-$(STAMP): requirements.lock pyproject.toml
+$(STAMP): requirements.lock pyproject.toml scripts/install.sh
 	scripts/install.sh $(VENV) $(PYTHON)  # uv with pip's index settings; pip where uv fails
 	$(PY) -c "import lapla.serve.proto as p; p.generate(force=True)"  # gRPC stubs of the driver service
 	rm -f $(VENV)/.installed-* && touch $@

@@ -38,6 +38,14 @@ else
   with_pip
   echo "installed requirements.lock with pip"
 fi
+# Compile every installed module to bytecode now. uv writes no bytecode by default, and where
+# PYTHONDONTWRITEBYTECODE is set (as on the CI machines) Python never writes the caches itself, so
+# each process would compile torch, Lightning, MLflow and MetaDrive from source again: `import
+# lightning` took 16 s instead of 7, a fresh MLflow store 3.9 s instead of 0.9. Files already
+# compiled are skipped (about 9 s on 2 cores); a file that does not compile on this Python (torch
+# ships Python 3.12 syntax in its test helpers) stays source, which is what Python would do.
+site=$("$py" -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")
+"$py" -m compileall -qq -j 0 "$site" || true
 # the lock means the CPU build of torch on a machine without a GPU (a CUDA build is several GB)
 "$py" -c "import torch; torch.__version__.endswith('+cpu') or torch.cuda.is_available() or \
 print(f'warning: installed torch {torch.__version__}, a CUDA build on a machine without a GPU: see pip config list')"
