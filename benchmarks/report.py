@@ -334,7 +334,10 @@ def details(results: dict) -> str:
             "| stage | seconds | ended (UTC) |",
             "|---|---|---|",
         ]
-        for name, row in rec["stages"].items():
+        # in the order they ended (a reused JSON holds them sorted by name); stages not recorded last
+        for name, row in sorted(
+            rec["stages"].items(), key=lambda kv: (not kv[1].get("recorded"), kv[1].get("end", ""))
+        ):
             parts.append(
                 f"| {name} | {row['seconds']:.1f} | {row['end']} |"
                 if row.get("recorded")
@@ -396,6 +399,22 @@ def details(results: dict) -> str:
                 f"{_s(r['wall_s'])} = physics {_s(r['sim_s'])} + rendering {_s(r['render_s'])} + replanning "
                 f"RPCs {_s(r['replan_s'])} (planner {_s(r['plan_s'])}, {r['drives']} drives) + server start "
                 f"{_s(r['server_start_s'])} + the rest {_s(r['other_s'])}."
+            )
+        parts.append("")
+    up = results.get("startup")
+    if up and "targets" in up:
+        venv = up["venv"]
+        parts += [
+            f"### 7. Process start-up (a fresh `python -c`, s p50 of {up['runs']}; the venv has bytecode for "
+            f"{venv['with_bytecode']:,} of {venv['modules']:,} modules)",
+            "",
+            "| import | with the venv's bytecode | compiled from source | source ÷ bytecode |",
+            "|---|---|---|---|",
+        ]
+        for name, t in up["targets"].items():
+            parts.append(
+                f"| {name} (`{t['statement']}`) | {t['s']['bytecode']['p50']:.2f} | {t['s']['source']['p50']:.2f} | "
+                f"{_x(t['source_over_bytecode_p50'])} |"
             )
         parts.append("")
     return "\n".join(parts)

@@ -12,7 +12,7 @@ each with its own date.
 
 Benchmarks (see each module's docstring): camera_rig, simulator (MetaDrive, closed loop),
 pipeline (no-op and recorded cold repro), training, serving, planner_latency (tiny and mid-size;
-the longest, ~half of the run).
+the longest, ~half of the run), startup (imports in a fresh process, with and without bytecode).
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ BENCHMARKS = {
     "training": "bench_training",
     "serving": "bench_serving",
     "planner_latency": "bench_planner_latency",
+    "startup": "bench_startup",
 }
 
 

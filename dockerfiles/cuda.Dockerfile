@@ -36,7 +36,9 @@ RUN grep -qx "deepspeed==${DEEPSPEED_VERSION}" requirements.lock \
        uv pip install --python /opt/venv/bin/python --no-build-isolation --no-deps "deepspeed==${DEEPSPEED_VERSION}" \
     && DS_ACCELERATOR=cuda python -m deepspeed.env_report
 COPY . .
-RUN uv pip install --python /opt/venv/bin/python --no-deps -e . \
+# --compile-bytecode: uv compiles the whole venv (it writes no bytecode by default, and a container's
+# __pycache__ files are lost with it, so every launch would compile torch and Lightning again)
+RUN uv pip install --python /opt/venv/bin/python --no-deps --compile-bytecode -e . \
     && python -c "from lapla.serve.proto import egodriver_pb2, egodriver_pb2_grpc"
 
 FROM nvidia/cuda:${CUDA_VERSION}-runtime-ubuntu${UBUNTU_VERSION}

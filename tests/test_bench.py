@@ -16,7 +16,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 import report  # noqa: E402
 
-NAMES = ("camera_rig", "simulator", "pipeline", "training", "serving", "planner_latency")
+NAMES = ("camera_rig", "simulator", "pipeline", "training", "serving", "planner_latency", "startup")
 
 
 @pytest.fixture(scope="module")
@@ -94,12 +94,18 @@ def test_smoke_run_writes_every_report(smoke):
     rig = json.loads((out / "camera_rig.json").read_text())
     assert rig["views"] == 4 and rig["ms_per_step"]["render"]["p50"] > 0
 
+    up = json.loads((out / "startup.json").read_text())
+    assert up["venv"]["modules"] > 0 and 0 <= up["venv"]["share"] <= 1
+    for t in up["targets"].values():
+        _stat(t["s"]["bytecode"]), _stat(t["s"]["source"])
+        assert t["source_over_bytecode_p50"] > 0
+
     summary = json.loads((out / "summary.json").read_text())
     assert summary["smoke"] is True and summary["benchmarks"] == list(NAMES)
     assert {1, 2, 3, 4, 5, 6} <= {g["item"] for g in summary["goals"]}
     table = (out / "table.md").read_text()
     assert table.startswith("## Benchmarks") and "| # | figure | measured | goal | met | source |" in table
-    assert summary["machine"]["cpu"] in table and "smoke settings" in table
+    assert summary["machine"]["cpu"] in table and "smoke settings" in table and "### 7. Process start-up" in table
     assert "## Benchmarks" in stdout
 
 
