@@ -111,7 +111,7 @@ def stage_records(repo: Path) -> list[tuple[str, Path]]:
             found = [p for p in paths if p.endswith("mlflow_run.json")]
             found += [f"{p}/mlflow_run.json" for p in paths if not Path(p).suffix]  # a folder out records inside
             if found:
-                out.append((stage.addressing, repo / found[0]))
+                out.append((stage.name, repo / found[0]))  # not .addressing: relative to the cwd
         return out
 
 

@@ -76,19 +76,12 @@ def run(opts: Options) -> dict:
     }
     with tempfile.TemporaryDirectory(dir=opts.workdir) as prefix:
         stdlib = sysconfig.get_paths()["stdlib"]
-        compile_stdlib = [
-            sys.executable,
-            "-X",
-            f"pycache_prefix={prefix}",
-            "-m",
-            "compileall",
-            "-qq",
-            "-j",
-            "0",
-            stdlib,
-        ]
+        # -S: no site, so no .pth file imports (and compiles) a module of the venv into the prefix
+        compile_stdlib = [sys.executable, "-S", "-X", f"pycache_prefix={prefix}", "-m", "compileall", "-qq", "-j", "0"]
+        compile_stdlib.append(stdlib)
         subprocess.run(compile_stdlib, env={**env, "PYTHONDONTWRITEBYTECODE": ""}, capture_output=True)
-        venv_bytecode = Path(prefix + str(site.resolve()))  # where the source mode would write the venv's
+        # where the source mode would write the venv's bytecode (the venv's path as given, and resolved)
+        venv_bytecode = {Path(prefix + str(site.absolute())), Path(prefix + str(site.resolve()))}
         modes = {
             "bytecode": (env, []),
             "source": ({**env, "PYTHONDONTWRITEBYTECODE": "1"}, ["-X", f"pycache_prefix={prefix}"]),
@@ -100,7 +93,7 @@ def run(opts: Options) -> dict:
                     seconds = time_import(statement, mode_env, extra)
                     if i >= warmup:
                         times[mode].append(seconds)
-            assert not venv_bytecode.exists(), "the source mode wrote the venv's bytecode"
+            assert not any(p.exists() for p in venv_bytecode), "the prefix holds bytecode of the venv"
             s = {mode: stats(v) for mode, v in times.items()}
             out["targets"][name] = {
                 "statement": statement,

@@ -95,6 +95,10 @@ def main(argv=None) -> int:
                 old.pop("machine", None)
                 reused[name] = old["run"]["date"]
                 results[name] = old
+    if "pipeline" in reused:  # its cold run is a file of its own (bench_pipeline.py --cold), maybe newer
+        from bench_pipeline import read_cold
+
+        results["pipeline"]["cold"] = read_cold(Path(opts.repo))
     results = {k: results[k] for k in BENCHMARKS if k in results}
     summary = {
         "date": date,
