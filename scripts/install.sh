@@ -39,9 +39,10 @@ else
   echo "installed requirements.lock with pip"
 fi
 # Compile every installed module to bytecode now. uv writes no bytecode by default, and where
-# PYTHONDONTWRITEBYTECODE is set (as on the CI machines) Python never writes the caches itself, so
-# each process would compile torch, Lightning, MLflow and MetaDrive from source again: `import
-# lightning` took 16 s instead of 7, a fresh MLflow store 3.9 s instead of 0.9. Files already
+# PYTHONDONTWRITEBYTECODE is set (as on the machines this project is developed and tested on) Python
+# never writes the caches itself, so each process would compile torch, Lightning, MLflow and
+# MetaDrive from source again: `import lightning` took 14-16 s instead of 6-7, opening an MLflow
+# store in a new process 3.9 s instead of 0.9 (benchmarks/bench_startup.py). Files already
 # compiled are skipped (about 9 s on 2 cores); a file that does not compile on this Python (torch
 # ships Python 3.12 syntax in its test helpers) stays source, which is what Python would do.
 site=$("$py" -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")

@@ -97,7 +97,8 @@ def test_smoke_run_writes_every_report(smoke):
     up = json.loads((out / "startup.json").read_text())
     assert up["venv"]["modules"] > 0 and 0 <= up["venv"]["share"] <= 1
     for t in up["targets"].values():
-        _stat(t["s"]["bytecode"]), _stat(t["s"]["source"])
+        _stat(t["s"]["bytecode"])
+        _stat(t["s"]["source"])
         assert t["source_over_bytecode_p50"] > 0
 
     summary = json.loads((out / "summary.json").read_text())
