@@ -26,11 +26,10 @@ import subprocess
 import sys
 import sysconfig
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import Options, log, main_for, stats  # noqa: E402
+from common import Options, log, main_for, ratio, round_robin, stats  # noqa: E402
 
 # what the processes of the pipeline import first (the stage scripts import lapla.tracking, i.e.
 # MLflow; the training stages Lightning; a closed-loop worker MetaDrive; `lapla serve` the planner)
@@ -55,10 +54,9 @@ def bytecode_share(site: Path) -> dict:
     return {"modules": sources, "with_bytecode": compiled, "share": compiled / sources if sources else None}
 
 
-def time_import(statement: str, env: dict, extra: list[str]) -> float:
-    t0 = time.perf_counter()
-    subprocess.run([sys.executable, *extra, "-c", statement], env=env, check=True, capture_output=True)
-    return time.perf_counter() - t0
+def python(statement: str, env: dict, extra: list[str]):
+    """A callable that runs ``statement`` in a fresh interpreter (``extra``: its options)."""
+    return lambda: subprocess.run([sys.executable, *extra, "-c", statement], env=env, check=True, capture_output=True)
 
 
 def run(opts: Options) -> dict:
@@ -79,6 +77,7 @@ def run(opts: Options) -> dict:
         # -S: no site, so no .pth file imports (and compiles) a module of the venv into the prefix
         compile_stdlib = [sys.executable, "-S", "-X", f"pycache_prefix={prefix}", "-m", "compileall", "-qq", "-j", "0"]
         compile_stdlib.append(stdlib)
+        # (exit code 1 for the standard library's deliberately broken lib2to3 test data: not checked)
         subprocess.run(compile_stdlib, env={**env, "PYTHONDONTWRITEBYTECODE": ""}, capture_output=True)
         # where the source mode would write the venv's bytecode (the venv's path as given, and resolved)
         venv_bytecode = {Path(prefix + str(site.absolute())), Path(prefix + str(site.resolve()))}
@@ -87,18 +86,14 @@ def run(opts: Options) -> dict:
             "source": ({**env, "PYTHONDONTWRITEBYTECODE": "1"}, ["-X", f"pycache_prefix={prefix}"]),
         }
         for name, statement in targets.items():
-            times: dict[str, list[float]] = {mode: [] for mode in modes}
-            for i in range(warmup + runs):  # round robin: bytecode, source, bytecode, ...
-                for mode, (mode_env, extra) in modes.items():
-                    seconds = time_import(statement, mode_env, extra)
-                    if i >= warmup:
-                        times[mode].append(seconds)
+            calls = {mode: python(statement, mode_env, extra) for mode, (mode_env, extra) in modes.items()}
+            ms = round_robin(calls, runs, warmup)  # bytecode, source, bytecode, ...
             assert not any(p.exists() for p in venv_bytecode), "the prefix holds bytecode of the venv"
-            s = {mode: stats(v) for mode, v in times.items()}
+            s = {mode: stats([t / 1e3 for t in v]) for mode, v in ms.items()}  # seconds
             out["targets"][name] = {
                 "statement": statement,
                 "s": s,
-                "source_over_bytecode_p50": s["source"]["p50"] / s["bytecode"]["p50"],
+                "source_over_bytecode_p50": ratio(s["source"], s["bytecode"]),
             }
             log(
                 f"startup {name}: bytecode {s['bytecode']['p50']:.2f} s, source {s['source']['p50']:.2f} s "
