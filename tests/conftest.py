@@ -8,6 +8,9 @@ import os
 import sys
 from pathlib import Path
 
+import lapla  # noqa: F401  first: pins numpy's and torch's CPU kernels before they load (lapla/__init__.py)
+
+# isort: split
 import numpy as np
 import pytest
 import yaml
