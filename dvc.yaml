@@ -4,6 +4,7 @@ stages:
   extract:
     cmd: python pipeline/extract.py
     deps:
+      - src/lapla/__init__.py        # pins the CPU kernels (reproducible across CPU models)
       - pipeline/extract.py
       - src/lapla/data
       - src/lapla/io.py
@@ -34,6 +35,7 @@ stages:
   prior:
     cmd: python pipeline/prior.py
     deps:
+      - src/lapla/__init__.py
       - pipeline/prior.py
       - src/lapla/prior/rvq_vae.py
       - src/lapla/prior/features.py
@@ -77,6 +79,7 @@ stages:
   quantizers:                      # the paper's quantization table: 12 quantizers in one stage (quantizers.workers processes)
     cmd: python pipeline/quantizers.py
     deps:
+      - src/lapla/__init__.py
       - pipeline/quantizers.py
       - src/lapla/prior/rvq_vae.py
       - src/lapla/prior/features.py
@@ -111,6 +114,7 @@ stages:
   quantization_report:
     cmd: python pipeline/quantization_report.py
     deps:
+      - src/lapla/__init__.py
       - pipeline/quantization_report.py
       - src/lapla/prior/report.py
       - src/lapla/config/quantizers.py
@@ -144,6 +148,7 @@ stages:
   freeze:
     cmd: python pipeline/freeze.py
     deps:
+      - src/lapla/__init__.py
       - pipeline/freeze.py
       - src/lapla/prior/frozen.py
       - src/lapla/prior/rvq_vae.py
@@ -177,6 +182,7 @@ stages:
   finetune:
     cmd: python -m lapla.launch pipeline/finetune.py   # base.launcher: local | torchrun | deepspeed | slurm
     deps:
+      - src/lapla/__init__.py
       - pipeline/finetune.py
       - src/lapla/launch.py
       - src/lapla/distributed
@@ -223,6 +229,7 @@ stages:
   finetune_ar_tokens:              # the AutoVLA-style baseline: same vla settings, variant ar_tokens
     cmd: python -m lapla.launch pipeline/finetune.py --variant ar_tokens
     deps:
+      - src/lapla/__init__.py
       - pipeline/finetune.py
       - src/lapla/launch.py
       - src/lapla/distributed
@@ -269,6 +276,7 @@ stages:
   eval_open:
     cmd: python pipeline/eval_open.py
     deps:
+      - src/lapla/__init__.py
       - pipeline/eval_open.py
       - src/lapla/eval
       - src/lapla/config/__init__.py
@@ -320,6 +328,7 @@ stages:
       shard: [0, 1]                         # 0 .. eval_closed.shards - 1 (the merge checks every one)
     cmd: python pipeline/eval_closed.py ${item.planner} ${item.shard}
     deps:
+      - src/lapla/__init__.py
       - pipeline/eval_closed.py
       - src/lapla/closed_loop
       - src/lapla/serve
@@ -358,6 +367,7 @@ stages:
   eval_closed_report:              # merge the shards; fails naming any missing shard or scenario
     cmd: python pipeline/eval_closed_report.py
     deps:
+      - src/lapla/__init__.py
       - pipeline/eval_closed_report.py
       - src/lapla/closed_loop
       - src/lapla/serve
@@ -403,6 +413,7 @@ stages:
   register:                        # lapla-planner version @candidate, after both evaluations
     cmd: python pipeline/register.py
     deps:
+      - src/lapla/__init__.py
       - pipeline/register.py
       - src/lapla/tracking
       - src/lapla/vla/planner.py
@@ -430,6 +441,7 @@ stages:
   promote:                         # the last stage: @champion moves only when the gates pass
     cmd: python pipeline/promote.py
     deps:
+      - src/lapla/__init__.py
       - pipeline/promote.py
       - src/lapla/io.py
       - src/lapla/tracking/__init__.py
