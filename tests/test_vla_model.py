@@ -403,3 +403,26 @@ def test_route_tokens_zero_is_the_papers_sequence(env):
         b = model(dict(batch, route=batch["route"] * 3))["candidates"]
     torch.testing.assert_close(a, b)
     assert model.seq.n_route == 0 and not hasattr(model, "phi_route")
+
+
+def test_visual_token_dropout_masks_tokens_in_training_only(env_default):
+    model, batch = env_default["model"], dict(env_default["batch"])
+    train = env_default["params"].train.model_copy(update={"visual_token_dropout": 0.5})
+    model.params = env_default["params"].model_copy(update={"train": train})
+    try:
+        vis = model.embed(batch["visual_ids"])
+        model.train()
+        torch.manual_seed(0)
+        mask = model.visual_mask(vis)
+        assert mask.shape == batch["visual_ids"].shape and 0.3 < mask.float().mean() < 0.7
+        with torch.no_grad():  # a different draw masks other tokens: the plan moves
+            a, b = model(batch)["candidates"], model(batch)["candidates"]
+        assert not torch.allclose(a, b)
+        model.eval()
+        assert bool(model.visual_mask(vis).all())
+        with torch.no_grad():
+            c, d = model(batch)["candidates"], model(batch)["candidates"]
+        torch.testing.assert_close(c, d)
+    finally:
+        model.params = env_default["params"]
+        model.eval()

@@ -58,6 +58,7 @@ class TrainParams(Section):
     lora_lr: float = Field(2e-3, gt=0, le=1)  # vla.tune = lora: the adapters
     backbone_lr: float = Field(1e-3, gt=0, le=1)  # vla.tune = full: the language model's weights
     weight_decay: float = Field(0.0, ge=0, le=1)
+    visual_token_dropout: float = Field(0.0, ge=0, lt=1)  # share of visual tokens masked out per training sample
     warmup_steps: NonNegInt = 20
     num_workers: NonNegInt = 0
     threads: NonNegInt = 0  # torch threads; 0 keeps torch's default

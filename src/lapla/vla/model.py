@@ -147,7 +147,7 @@ class LaPlaModel(nn.Module):
         hist = self.phi_hist(self.history_latents(batch["hist_feat"])).to(vis.dtype)
         cmd = batch["command"].long()
         ones = lambda n: torch.ones(b, n, dtype=torch.long, device=vis.device)  # noqa: E731
-        parts, masks = [vis, hist], [ones(vis.shape[1]), ones(hist.shape[1])]
+        parts, masks = [vis, hist], [self.visual_mask(vis), ones(hist.shape[1])]
         if self.R:
             route = batch["route"][:, : self.R].to(self.phi_route.net[0].weight.dtype) / ROUTE_SCALE_M
             parts.append(self.phi_route(route).to(vis.dtype))
@@ -155,6 +155,14 @@ class LaPlaModel(nn.Module):
         parts.append(self.embed(self.instr_table[cmd]))
         masks.append(self.instr_mask[cmd])
         return torch.cat(parts, dim=1), torch.cat(masks, dim=1)
+
+    def visual_mask(self, vis: torch.Tensor) -> torch.Tensor:
+        """The visual tokens' attention mask: all ones, except while training with
+        ``vla.train.visual_token_dropout`` = p, when each token is masked out with probability p."""
+        p = self.params.train.visual_token_dropout
+        if self.training and p > 0:
+            return (torch.rand(vis.shape[:2], device=vis.device) >= p).long()
+        return torch.ones(vis.shape[:2], dtype=torch.long, device=vis.device)
 
     def prefix_embeddings(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """[V, A, R, N, P]: the conditioning, then the T action queries."""
