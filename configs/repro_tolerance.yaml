@@ -29,3 +29,9 @@ ignore:
 rules:
   # Lightning's last.ckpt holds the loops' run state: its size moves by tens of bytes run to run
   - {match: "*:checkpoint_mb", rel: 0.001}
+  # the closed loop's comfort metrics (Savitzky-Golay derivatives, in scipy) moved by <= 2e-14
+  # relative between an AMD EPYC with AVX-512 and one without, with the CPU pins of
+  # src/lapla/__init__.py (every other closed-loop value equal); scipy's bundled OpenBLAS picks its
+  # kernels by CPU and is not pinned yet
+  - {match: "*jerk*", rel: 1.0e-9}
+  - {match: "*lateral_acceleration*", rel: 1.0e-9}
