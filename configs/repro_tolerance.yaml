@@ -32,6 +32,7 @@ rules:
   # the closed loop's comfort metrics (Savitzky-Golay derivatives, in scipy) moved by <= 2e-14
   # relative between an AMD EPYC with AVX-512 and one without, with the CPU pins of
   # src/lapla/__init__.py (every other closed-loop value equal); scipy's bundled OpenBLAS picks its
-  # kernels by CPU and is not pinned yet
+  # kernels by CPU (SkylakeX there, Haswell/Zen without AVX-512: a Savitzky-Golay filter's bits differ
+  # between them) and is not pinned yet (OPENBLAS_CORETYPE=Haswell would be the pin)
   - {match: "*jerk*", rel: 1.0e-9}
   - {match: "*lateral_acceleration*", rel: 1.0e-9}
