@@ -195,7 +195,8 @@ def test_expert_reproduces_the_versioned_route():
 def test_lapla_eval_closed_scores_rows_on_any_scenario_file(project):
     """`lapla eval closed` (tuning on other scenario files): the planner and the expert on the
     fixture's file, two shards of one process each at once, rows identical to the stage's (one
-    shard over two worker processes)."""
+    shard over two worker processes), and the rollout GIF of the scenario asked for with --gif, for
+    each row and no other scenario."""
     from lapla.closed_loop.shard import read_rows
 
     root, out = project["root"], project["root"] / "tune"
@@ -214,8 +215,14 @@ def test_lapla_eval_closed_scores_rows_on_any_scenario_file(project):
         str(root / "scenarios.yaml"),
         "--output",
         str(out),
+        "--gif",
+        "s1",
     )
     log = finish(proc)
+    for row in ("lapla", "expert"):
+        gifs = sorted(p.name for p in (out / row / "gifs").iterdir())
+        assert gifs == ["s1.gif"], (row, gifs)
+        assert (out / row / "gifs" / "s1.gif").read_bytes()[:6] == b"GIF89a"
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["rows"]) == {"lapla", "expert"} and "lapla: SR" in log
     assert all(r["scenarios"] == 2 for r in summary["rows"].values())
@@ -243,3 +250,22 @@ def test_lapla_eval_closed_scores_rows_on_any_scenario_file(project):
     )
     _, err = bad.communicate(timeout=120)
     assert bad.returncode == 2 and "expected ROW=PATH" in err
+    no_such = run(
+        root,
+        project["env"],
+        "-m",
+        "lapla.cli",
+        "eval",
+        "closed",
+        "--planner",
+        "expert",
+        "--scenarios",
+        str(root / "scenarios.yaml"),
+        "--output",
+        str(root / "tune_bad"),
+        "--gif",
+        "s9",
+    )
+    _, err = no_such.communicate(timeout=120)
+    assert no_such.returncode == 2 and "no scenario s9" in err, err
+    assert not (root / "tune_bad").exists()  # refused before any rollout

@@ -168,7 +168,11 @@ def _eval_closed(args) -> int:
             return 2
         planners[row] = path
     params = load_section("eval_closed", args.params)
-    summary = score(params, planners, args.scenarios, args.output, args.workers)
+    try:
+        summary = score(params, planners, args.scenarios, args.output, args.workers, args.gif)
+    except ValueError as e:
+        print(f"lapla eval closed: {e}", file=sys.stderr)
+        return 2
     for row, agg in summary["rows"].items():
         print(
             f"{row}: SR {agg['success_rate']:.1f} FC {agg['fault_collision_rate']:.1f} OR {agg['offroad_rate']:.1f} "
@@ -232,6 +236,13 @@ def main(argv: list[str] | None = None) -> int:
     closed.add_argument("--output", required=True, help="folder for the rows' scenarios.csv and summary.json")
     closed.add_argument("--workers", type=int, default=2, help="shards driven at once (one process each)")
     closed.add_argument("--params", default="params.yaml", help="for the eval_closed section (controller, rate)")
+    closed.add_argument(
+        "--gif",
+        action="append",
+        default=[],
+        metavar="SCENARIO",
+        help="also write each row's rollout GIF of this scenario id (<output>/<row>/gifs/; repeatable)",
+    )
     closed.set_defaults(func=_eval_closed)
 
     srv = sub.add_parser("serve", help="the AlpaSim-compatible gRPC driver service (egodriver.EgodriverService)")
