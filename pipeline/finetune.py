@@ -91,6 +91,10 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     layout, lay = read_layout(params.data), extract.layout
     stale = layout_mismatch(layout, lay, params.data)
+    if not stale and params.train.lateral_shift_m > 0 and params.train.lateral_shift_share > 0:
+        from lapla.vla.data import lateral_shift_error
+
+        stale = lateral_shift_error(layout)
     if stale:
         print(f"finetune: {stale}", file=sys.stderr)
         return 2

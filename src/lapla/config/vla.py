@@ -59,6 +59,12 @@ class TrainParams(Section):
     backbone_lr: float = Field(1e-3, gt=0, le=1)  # vla.tune = full: the language model's weights
     weight_decay: float = Field(0.0, ge=0, le=1)
     visual_token_dropout: float = Field(0.0, ge=0, lt=1)  # share of visual tokens masked out per training sample
+    # beyond the paper (0 = the paper's data as recorded): a training sample is moved sideways by up to
+    # lateral_shift_m (route points shifted, future bent back to the lane over lateral_shift_recovery_s);
+    # needs a dataset extracted with route_anchor: lane (lapla.vla.data.lateral_shift)
+    lateral_shift_m: float = Field(0.0, ge=0, le=5)
+    lateral_shift_share: float = Field(0.5, ge=0, le=1)  # share of the training samples shifted
+    lateral_shift_recovery_s: float = Field(2.5, gt=0, le=10)
     warmup_steps: NonNegInt = 20
     num_workers: NonNegInt = 0
     threads: NonNegInt = 0  # torch threads; 0 keeps torch's default

@@ -135,10 +135,58 @@ class EpochSampler(Sampler):
         return iter(keys.tolist())
 
 
+def recovery_profile(future_steps: int, dt: float, recovery_s: float) -> torch.Tensor:
+    """s(t) at the future steps t = dt .. F dt: the share of a sideways offset the ego has taken
+    back by then, a smoothstep from 0 (now) to 1 at ``recovery_s``."""
+    u = (torch.arange(1, future_steps + 1, dtype=torch.float32) * dt / recovery_s).clamp(max=1.0)
+    return u * u * (3 - 2 * u)
+
+
+def lateral_shift(route: torch.Tensor, future: torch.Tensor, offset: float, profile: torch.Tensor):
+    """The sample as if the ego stood ``offset`` metres to its left (negative: right) of where it
+    was, on a path parallel to its own (so the history's displacements are unchanged): the route
+    (anchored at the lane's centre) appears ``offset`` to the right, and the expert's future, which
+    ends on the recorded path, starts at the ego and takes the offset back along ``profile``:
+    ``y'_t = y_t - offset * s(t)``. The loss reads the future's positions only; its headings stay.
+    Returns (route', future')."""
+    route = route.clone()
+    route[:, 1] -= offset
+    future = future.clone()
+    future[:, 1] -= offset * profile
+    return route, future
+
+
+def lateral_shift_error(layout) -> str:
+    """Why ``vla.train.lateral_shift_m`` > 0 cannot train on this dataset ("" when it can)."""
+    anchor = getattr(layout, "route_anchor", None)
+    if anchor == "lane":
+        return ""
+    return (
+        f"vla.train.lateral_shift_m > 0 needs a dataset whose route starts at the lane's centre "
+        f"(extract.metadrive.route_anchor: lane); this one has route_anchor = {anchor}: with the ego "
+        f"anchor a sideways offset never shows in the route"
+    )
+
+
 class VLADataset(Dataset):
-    def __init__(self, enc: Encoded, tokenizer, seed: int, vqa_pairs: int, vqa_max_tokens: int, with_vqa: bool):
+    """Encoded frames as training samples. With ``shift`` = (max offset m, share, profile s(t)),
+    a ``share`` of the samples (drawn per sample and epoch from the seed) get a sideways offset
+    drawn uniformly from [-m, m] (:func:`lateral_shift`; samples with no valid route are left as
+    they are)."""
+
+    def __init__(
+        self,
+        enc: Encoded,
+        tokenizer,
+        seed: int,
+        vqa_pairs: int,
+        vqa_max_tokens: int,
+        with_vqa: bool,
+        shift: tuple[float, float, torch.Tensor] | None = None,
+    ):
         self.enc, self.tok, self.seed = enc, tokenizer, seed
         self.vqa_pairs, self.vqa_max_tokens, self.with_vqa = vqa_pairs, vqa_max_tokens, with_vqa
+        self.shift = shift
 
     def __len__(self):
         return len(self.enc)
@@ -157,6 +205,12 @@ class VLADataset(Dataset):
             "route_valid": e.route_valid[i],
             "index": i,
         }
+        if self.shift is not None and bool(e.route_valid[i]):
+            most, share, profile = self.shift
+            rng = np.random.default_rng([self.seed, epoch, i, 1])  # its own stream (VQA draws from another)
+            if rng.random() < share:
+                offset = float(rng.uniform(-most, most))
+                item["route"], item["future"] = lateral_shift(e.route[i], e.future[i], offset, profile)
         if self.with_vqa:
             pairs = e.vqa[i]
             rng = np.random.default_rng([self.seed, epoch, i])
@@ -194,9 +248,16 @@ class VLADataModule(L.LightningDataModule):
     Trainer fits, each rank's loaders hold its shard of the epoch (:class:`EpochSampler`; the
     Trainer runs with ``use_distributed_sampler=False``); outside it they hold every frame."""
 
-    def __init__(self, train: Encoded, val: Encoded, tokenizer, params, seed: int):
+    def __init__(self, train: Encoded, val: Encoded, tokenizer, params, seed: int, layout=None):
         super().__init__()
         self.train_enc, self.val_enc, self.tok, self.params, self.seed = train, val, tokenizer, params, seed
+        t = params.train
+        self.shift = None
+        if t.lateral_shift_m > 0 and t.lateral_shift_share > 0:
+            if layout is None or getattr(layout, "route_anchor", "ego") != "lane":
+                raise ValueError(lateral_shift_error(layout))
+            profile = recovery_profile(layout.future_steps, layout.dt, t.lateral_shift_recovery_s)
+            self.shift = (t.lateral_shift_m, t.lateral_shift_share, profile)
         self.rank, self.world = 0, 1
 
     def setup(self, stage: str) -> None:
@@ -215,6 +276,7 @@ class VLADataModule(L.LightningDataModule):
             self.params.vqa_pairs,
             self.params.vqa_max_tokens,
             with_vqa=train and self.params.uses_vqa,
+            shift=self.shift if train else None,
         )
         workers = t.num_workers
         sampler = EpochSampler(len(ds), self.seed, shuffle=train, rank=self.rank, world=self.world, even=train)

@@ -358,7 +358,7 @@ def fit_vla(
         f"finetune: {params.variant}: backbone {counts['backbone']:,} parameters (tune: {params.tune}), trainable "
         f"{counts['trainable']:,} (LoRA {counts['lora']:,}); sequence {model.seq.to_dict()}"
     )
-    dm = VLADataModule(train_enc, val_enc, tok, params, seed)
+    dm = VLADataModule(train_enc, val_enc, tok, params, seed, layout)
     ckpt = LastCheckpoint(ckpt_dir / LAST)
     trainer = make_trainer(params, accelerator, strategy, logger, [ckpt, *callbacks], max_steps)
     t1 = time.perf_counter()
@@ -426,7 +426,7 @@ def camera_check(result: dict, params, layout) -> dict:
     blank = encode_rows(
         result.val_rows, model.emu, params.backbone.image_size, layout.history_steps, layout.future_steps, blank=True
     )
-    dm_blank = type(dm)(dm.train_enc, blank, dm.tok, params, dm.seed)
+    dm_blank = type(dm)(dm.train_enc, blank, dm.tok, params, dm.seed, layout)
     res_b, pred_b = evaluate(model, dm_blank.val_dataloader(), layout.dt)
     out = {f"val/{k}": v for k, v in res.items()}
     out.update({f"val_blank/{k}": v for k, v in res_b.items()})
