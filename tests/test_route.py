@@ -204,7 +204,10 @@ def test_input_checks_see_a_planner_that_follows_the_route_and_one_that_ignores_
         )
     for planner, moves in ((Follows(), True), (Ignores(), False)):
         plan = np.stack([planner.plan({"route": f.route, "command": f.command})["plan"][:, :2] for f in frames])
-        out = input_checks(planner, frames, plan)
+        out = input_checks(planner, frames, plan, dt=0.5)
         assert (out["command_swap_plan_change_m"] > 0.4) == moves
+        offsets = [out[f"route_offset_response_{t}s"] for t in (1, 2, 3)]  # 6 waypoints at 0.5 s
+        assert offsets == pytest.approx([1.0] * 3 if moves else [0.0] * 3)
+        assert "route_offset_response_1s" not in input_checks(planner, frames, plan)  # no dt: not asked
         assert (out["route_mirror_plan_change_m"] > 1.0) == moves
         assert out["route_mirror_follows_share"] == (1.0 if moves else 0.0)

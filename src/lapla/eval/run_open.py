@@ -59,11 +59,17 @@ def observation(frame: Frame) -> dict:
     }
 
 
-def input_checks(planner, val: list[Frame], plan: np.ndarray) -> dict:
+ROUTE_OFFSET_M = 1.0  # the sideways offset of the route-offset check
+
+
+def input_checks(planner, val: list[Frame], plan: np.ndarray, dt: float | None = None) -> dict:
     """Does the planner read its conditioning? The mean change (m, over the T waypoints) of its
     plan when the command is swapped (left <-> right, straight -> left) and when the route is
     mirrored (y -> -y; frames with a route), and on the frames whose route bends (> 2 m lateral
-    30 m ahead) the share whose plan moves toward the mirrored route at the horizon."""
+    30 m ahead) the share whose plan moves toward the mirrored route at the horizon. With ``dt``
+    (the waypoints' interval), ``route_offset_response_<t>s`` at each whole second t: the route
+    moved ``ROUTE_OFFSET_M`` to the right, as if the ego stood that far left of it, the share of
+    the offset the plan takes back by t (1: on the moved route, 0: the offset ignored)."""
     swap = {0: 2, 1: 0, 2: 0}
     swapped = np.stack(
         [planner.plan({**observation(fr), "command": swap[int(fr.command)]})["plan"][:, :2] for fr in val]
@@ -84,6 +90,16 @@ def input_checks(planner, val: list[Frame], plan: np.ndarray) -> dict:
             lateral = lateral[bent]
             moved = mirrored[bent, -1, 1] - plan[routed][bent, -1, 1]
             out["route_mirror_follows_share"] = float(np.mean(np.sign(moved) == -np.sign(lateral)))
+        if dt:
+            offset = np.float32([0, ROUTE_OFFSET_M])
+            shifted = np.stack(
+                [planner.plan({**observation(val[i]), "route": val[i].route - offset})["plan"][:, :2] for i in routed]
+            )
+            taken_back = (plan[routed][..., 1] - shifted[..., 1]) / ROUTE_OFFSET_M  # (frames, T)
+            for k in range(taken_back.shape[1]):
+                t = (k + 1) * dt
+                if abs(t - round(t)) < 1e-6:
+                    out[f"route_offset_response_{round(t)}s"] = float(taken_back[:, k].mean())
     return out
 
 
@@ -137,7 +153,7 @@ def run(params, dataset_dir: str, seed: int) -> dict:
             blanked = np.stack([planner.plan(observation(fr), blank=True)["plan"][:, :2] for fr in val])
             predictions[policy(variant).open_loop_row(blanked=True)] = (blanked, None)
             planner_info["cameras_blanked_plan_change_m"] = float(np.linalg.norm(plan - blanked, axis=-1).mean())
-        planner_info.update(input_checks(planner, val, plan))
+        planner_info.update(input_checks(planner, val, plan, layout.dt))
     rows, commands, figures = [], {}, []
     spread = (
         np.linspace(0, len(val) - 1, min(params.plot_frames, len(val))).round().astype(int)
