@@ -179,8 +179,8 @@ stages:
           persist: true
           cache: false
 
-  finetune:
-    cmd: python -m lapla.launch pipeline/finetune.py   # base.launcher: local | torchrun | deepspeed | slurm
+  finetune:                        # LaPla (vla.variant) and, beside it, the AutoVLA-style baseline: same vla settings, variant ar_tokens
+    cmd: python -m lapla.launch pipeline/finetune.py --beside ar_tokens   # base.launcher: local | torchrun | deepspeed | slurm
     deps:
       - src/lapla/__init__.py
       - pipeline/finetune.py
@@ -218,6 +218,10 @@ stages:
           persist: true
       - ${vla.output}:
           persist: true
+      - ${vla.checkpoints}_ar_tokens:
+          persist: true
+      - ${vla.output}_ar_tokens:
+          persist: true
     metrics:
       - reports/finetune/metrics.json:
           persist: true
@@ -225,47 +229,6 @@ stages:
       - reports/finetune/mlflow_run.json:
           persist: true
           cache: false
-
-  finetune_ar_tokens:              # the AutoVLA-style baseline: same vla settings, variant ar_tokens
-    cmd: python -m lapla.launch pipeline/finetune.py --variant ar_tokens
-    deps:
-      - src/lapla/__init__.py
-      - pipeline/finetune.py
-      - src/lapla/launch.py
-      - src/lapla/distributed
-      - src/lapla/vla
-      - src/lapla/prior/frozen.py
-      - src/lapla/prior/rvq_vae.py
-      - src/lapla/prior/kdisk.py
-      - src/lapla/prior/data.py
-      - src/lapla/prior/features.py
-      - src/lapla/data/bev.py
-      - src/lapla/data/images.py
-      - src/lapla/data/route.py
-      - src/lapla/data/schema.py
-      - src/lapla/data/shards.py
-      - src/lapla/io.py
-      - src/lapla/tracking/__init__.py
-      - src/lapla/tracking/lineage.py
-      - src/lapla/tracking/logger.py
-      - src/lapla/tracking/pipeline.py
-      - src/lapla/config/__init__.py
-      - src/lapla/config/extract.py
-      - src/lapla/config/freeze.py
-      - src/lapla/config/vla.py
-      - ${vla.data}
-      - ${freeze.output}
-    params:
-      - base
-      - extract.layout
-      - freeze.output
-      - vla
-    outs:
-      - ${vla.checkpoints}_ar_tokens:
-          persist: true
-      - ${vla.output}_ar_tokens:
-          persist: true
-    metrics:
       - reports/finetune_ar_tokens/metrics.json:
           persist: true
           cache: false

@@ -27,7 +27,6 @@ BAD = {
     "quantizers": ("quantizers.steps", "x"),
     "freeze": ("freeze.alias", ""),
     "finetune": ("vla.train.steps", "two hundred"),
-    "finetune_ar_tokens": ("vla.train.steps", "two hundred"),
     "eval_open": ("eval_open.plot_frames", "x"),
     "eval_closed@lapla-0": ("eval_closed.replan_hz", "fast"),
     "eval_closed@expert-1": ("eval_closed.replan_hz", "fast"),

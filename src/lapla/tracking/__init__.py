@@ -242,19 +242,7 @@ def stage_run(
                     logger.drain()
                 raise
             logger.drain()  # every training-loop batch lands before the run ends
-        out = Path(record_dir or Path(base.reports_dir) / stage) / "mlflow_run.json"
-        with atomic_file(out) as f:
-            # the URI as configured (relative for the local store), not this machine's absolute path
-            json.dump(
-                {
-                    "run_id": run.info.run_id,
-                    "experiment_id": experiment_id,
-                    "parent_run_id": parent_id,
-                    "tracking_uri": redact(configured),
-                },
-                f,
-                indent=2,
-            )
+        _record(Path(record_dir or Path(base.reports_dir) / stage), run, experiment_id, parent_id, configured)
         if lineage:
             outs = lineage.outs()
             client.log_batch(run.info.run_id, tags=[RunTag(f"dvc.outs.{p}", md5) for p, md5 in sorted(outs.items())])
@@ -271,6 +259,77 @@ def stage_run(
             except Exception:  # noqa: BLE001 - never hide the stage's own error behind this one
                 if ok:
                     raise
+
+
+def _record(directory: Path, run, experiment_id: str, parent_id: str | None, configured: str) -> None:
+    """``<directory>/mlflow_run.json``: the run id, experiment, parent and the URI as configured
+    (relative for the local store), not this machine's absolute path."""
+    with atomic_file(directory / "mlflow_run.json") as f:
+        json.dump(
+            {
+                "run_id": run.info.run_id,
+                "experiment_id": experiment_id,
+                "parent_run_id": parent_id,
+                "tracking_uri": redact(configured),
+            },
+            f,
+            indent=2,
+        )
+
+
+@contextlib.contextmanager
+def child_run(
+    name: str,
+    base,
+    params: Mapping,
+    parent_run_id: str,
+    run_name: str | None = None,
+    record_dir: str | Path | None = None,
+) -> Iterator[mlflow.ActiveRun]:
+    """Open a nested run of a stage's run (``parent_run_id``) for a part the stage trains beside
+    its own, in this process or in one the stage started, and yield it (the active run).
+
+    The run: named ``run_name`` (default ``name``), tagged ``lapla.stage`` = ``name`` and
+    ``lapla.part_of`` = the stage's, params flat, the git tags and the process tag (a killed
+    process's run is marked KILLED by the next stage), system metrics on. No lineage tags: the
+    stage's run carries them, as the stage's outs are hashed when all its parts are done. When the
+    part succeeds, ``<record_dir>/mlflow_run.json`` (default ``reports/<name>``) records it as
+    :func:`stage_run` does (its parent: the stage's run)."""
+    from mlflow.tracking import MlflowClient
+
+    from lapla.tracking import logger, pipeline
+
+    configured = os.environ.get("MLFLOW_TRACKING_URI") or base.tracking_uri
+    uri = tracking_uri(base.tracking_uri)
+    mlflow.set_tracking_uri(uri)
+    parent = MlflowClient(uri).get_run(parent_run_id)
+    experiment_id = parent.info.experiment_id
+    tags = {
+        "lapla.stage": name,
+        "lapla.part_of": parent.data.tags.get("lapla.stage", ""),
+        pipeline.PROCESS_TAG: pipeline.process_tag(),
+        **git_tags(),
+        **dvc_env_tags(),
+    }
+    with mlflow.start_run(
+        experiment_id=experiment_id,
+        run_name=run_name or name,
+        tags=tags,
+        parent_run_id=parent_run_id,
+        nested=True,
+        log_system_metrics=True,
+    ) as run:
+        items = list(flatten(params).items())
+        for i in range(0, len(items), 100):
+            mlflow.log_params(dict(items[i : i + 100]))
+        try:
+            yield run
+        except BaseException:
+            with contextlib.suppress(Exception):
+                logger.drain()
+            raise
+        logger.drain()
+    _record(Path(record_dir or Path(base.reports_dir) / name), run, experiment_id, parent_run_id, configured)
 
 
 def lightning_logger(run, tracking_uri: str | None = None):

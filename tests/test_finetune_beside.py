@@ -1,0 +1,153 @@
+"""The finetune stage's `--beside ar_tokens` (dvc.yaml's cmd): the AR-tokens baseline trained with the
+default's settings, side by side in a process of its own where there are cores for both, else one
+after the other; the same planners either way, one stage run with the variant as its child run.
+
+Each run goes through the stage's real entry (``python -m lapla.launch pipeline/finetune.py
+--beside ar_tokens``) in a scratch project: the repo's params.yaml with the tiny VLA of
+test_vla_common, synthetic frames and a tiny frozen prior. "serial" is pinned to one core (so the
+variants cannot go side by side); "torchrun" is 2 DDP processes, where each rank trains both in turn.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import socket
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+from conftest import REPO, FrameFactory, repo_params, venv_env
+from test_vla_common import TINY_VLA, write_dataset, write_prior
+
+pytestmark = pytest.mark.slow
+
+CORES = len(os.sched_getaffinity(0))
+TIMING = {"train_seconds", "backbone_seconds", "stage_seconds"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _project(root: Path, data: Path, prior: Path, launcher: str = "local", devices: int = 1) -> Path:
+    root.mkdir()
+    params = repo_params()
+    params["base"].update(launcher=launcher, tracking_uri="sqlite:///mlflow.db")
+    params["freeze"]["output"] = str(prior)
+    vla = json.loads(json.dumps(TINY_VLA))
+    vla.update(
+        data=str(data),
+        checkpoints="models/finetune",
+        output="models/planner",
+        devices=devices,
+        strategy="ddp" if devices > 1 else "auto",
+    )
+    vla["train"].update(steps=4, batch_size=4 // devices, threads=1)
+    params["vla"] = vla
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    return root
+
+
+def _run(root: Path, cores: set[int] | None = None) -> subprocess.CompletedProcess:
+    env = venv_env(
+        OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true", PYTHONWARNINGS="ignore", MASTER_PORT=str(_free_port())
+    )
+    for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "RANK", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK", "MASTER_ADDR"):
+        env.pop(var, None)
+    cmd = [sys.executable, "-m", "lapla.launch", str(REPO / "pipeline" / "finetune.py"), "--beside", "ar_tokens"]
+    pin = (lambda: os.sched_setaffinity(0, cores)) if cores else None
+    return subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=500, preexec_fn=pin)
+
+
+def _digest(path: Path) -> str:
+    h = hashlib.sha256()
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        h.update(str(f.relative_to(path)).encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    if CORES < 2:
+        pytest.skip("side by side needs 2 cores")
+    tmp = tmp_path_factory.mktemp("beside")
+    data = write_dataset(tmp / "data", FrameFactory(), n_train=8, n_val=4)
+    prior = write_prior(tmp)
+    out = {}
+    for name, launcher, devices, cores in (
+        ("side", "local", 1, None),
+        ("serial", "local", 1, {sorted(os.sched_getaffinity(0))[0]}),
+        ("torchrun", "torchrun", 2, None),
+    ):
+        root = _project(tmp / name, data, prior, launcher, devices)
+        proc = _run(root, cores)
+        assert proc.returncode == 0, f"{name}:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+        out[name] = (root, proc)
+    return out
+
+
+def test_side_by_side_only_where_there_are_cores(runs):
+    assert "finetune: M3, ar_tokens: side by side, one process each" in runs["side"][1].stdout
+    assert "one after the other (1 core for 2 variants at vla.train.threads = 1)" in runs["serial"][1].stdout
+    assert "one after the other (each variant takes every device and process of the run)" in runs["torchrun"][1].stdout
+    for name in runs:  # each variant's summary, printed once (rank 1 of the torchrun run trains only)
+        out = runs[name][1].stdout
+        assert out.count("finetune: M3: val L2") == out.count("finetune: ar_tokens: val L2") == 1, (name, out[-2000:])
+
+
+def test_side_by_side_trains_the_same_planners(runs):
+    (side, _), (serial, _) = runs["side"], runs["serial"]
+    for planner in ("planner", "planner_ar_tokens"):
+        assert (side / "models" / planner / "config.json").is_file()
+        assert _digest(side / "models" / planner) == _digest(serial / "models" / planner), planner
+    for report in ("finetune", "finetune_ar_tokens"):
+        one, two = (json.loads((r / "reports" / report / "metrics.json").read_text()) for r in (side, serial))
+        assert {k: v for k, v in one.items() if k not in TIMING} == {k: v for k, v in two.items() if k not in TIMING}
+    ar = json.loads((side / "reports" / "finetune_ar_tokens" / "metrics.json").read_text())
+    assert ar["global_step"] == 4 and "vocabulary/prior/ade_val_m" in ar  # the ar_tokens variant's own report
+    ddp = json.loads((runs["torchrun"][0] / "reports" / "finetune_ar_tokens" / "metrics.json").read_text())
+    assert ddp["world_size"] == 2 and ddp["global_step"] == 4
+
+
+def test_the_variant_is_a_child_of_the_stage_run(runs):
+    for name, (root, _) in runs.items():
+        stage = json.loads((root / "reports" / "finetune" / "mlflow_run.json").read_text())
+        child = json.loads((root / "reports" / "finetune_ar_tokens" / "mlflow_run.json").read_text())
+        assert child["parent_run_id"] == stage["run_id"] != child["run_id"], name
+        with sqlite3.connect(root / "mlflow.db") as db:
+            runs_ = dict(db.execute("SELECT run_uuid, status FROM runs").fetchall())
+            names = dict(db.execute("SELECT run_uuid, name FROM runs").fetchall())
+            tags = dict(db.execute("SELECT key, value FROM tags WHERE run_uuid = ?", (child["run_id"],)))
+            keys = {r[0] for r in db.execute("SELECT DISTINCT key FROM metrics WHERE run_uuid = ?", (child["run_id"],))}
+            variant = dict(db.execute("SELECT key, value FROM params WHERE run_uuid = ?", (child["run_id"],)))
+        assert runs_ == {stage["run_id"]: "FINISHED", child["run_id"]: "FINISHED"}, (name, runs_)
+        assert names[child["run_id"]] == "finetune@ar_tokens" and names[stage["run_id"]] == "finetune"
+        assert tags["mlflow.parentRunId"] == stage["run_id"] and tags["lapla.stage"] == "finetune_ar_tokens"
+        assert variant["vla.variant"] == "ar_tokens" and variant["vla.output"] == "models/planner_ar_tokens"
+        assert {"finetune/val/l2_3s", "val/l2_3s"} <= keys  # the stage's summary and Lightning's curve
+
+
+def test_a_failed_variant_fails_the_stage(tmp_path):
+    if CORES < 2:
+        pytest.skip("side by side needs 2 cores")
+    data = write_dataset(tmp_path / "data", FrameFactory(), n_train=8, n_val=4)
+    root = _project(tmp_path / "p", data, write_prior(tmp_path))
+    (root / "models").mkdir()
+    (root / "models" / "finetune_ar_tokens").write_text("not a folder\n")  # the variant cannot write here
+    proc = _run(root)
+    assert proc.returncode != 0
+    assert "finetune: the variants trained beside M3 failed: ar_tokens (exit code 1)" in proc.stderr, proc.stderr[
+        -3000:
+    ]
+    assert not (root / "reports" / "finetune" / "mlflow_run.json").exists()  # the stage recorded no success
+    with sqlite3.connect(root / "mlflow.db") as db:
+        statuses = dict(db.execute("SELECT name, status FROM runs").fetchall())
+    assert statuses == {"finetune": "FAILED", "finetune@ar_tokens": "FAILED"}, statuses
+    assert (root / "models" / "finetune_ar_tokens").read_text() == "not a folder\n"
