@@ -121,6 +121,7 @@ def test_the_variant_is_a_child_of_the_stage_run(runs):
         stage = json.loads((root / "reports" / "finetune" / "mlflow_run.json").read_text())
         child = json.loads((root / "reports" / "finetune_ar_tokens" / "mlflow_run.json").read_text())
         assert child["parent_run_id"] == stage["run_id"] != child["run_id"], name
+        assert child["tracking_uri"] == stage["tracking_uri"] == "sqlite:///mlflow.db", name  # as configured
         with sqlite3.connect(root / "mlflow.db") as db:
             runs_ = dict(db.execute("SELECT run_uuid, status FROM runs").fetchall())
             names = dict(db.execute("SELECT run_uuid, name FROM runs").fetchall())

@@ -177,6 +177,9 @@ def _pipeline_params() -> dict[str, str]:
         return {}
 
 
+_configured_uri: str | None = None  # the tracking URI as configured when this process's stage run opened
+
+
 @contextlib.contextmanager
 def stage_run(
     stage: str, base, params: Mapping, record_dir: str | Path | None = None, run_name: str | None = None
@@ -198,7 +201,9 @@ def stage_run(
     from lapla.tracking import lineage as lin
     from lapla.tracking import logger, pipeline
 
+    global _configured_uri
     configured = os.environ.get("MLFLOW_TRACKING_URI") or base.tracking_uri  # before set_tracking_uri exports it
+    _configured_uri = configured  # for the child runs of this stage opened in this process
     uri = tracking_uri(base.tracking_uri)
     try:
         check_reachable(uri)
@@ -299,7 +304,9 @@ def child_run(
 
     from lapla.tracking import logger, pipeline
 
-    configured = os.environ.get("MLFLOW_TRACKING_URI") or base.tracking_uri
+    # as configured: the stage's in this process (MLflow has exported the resolved URI since), else
+    # the environment's (a process the stage started restores the stage's own)
+    configured = _configured_uri or os.environ.get("MLFLOW_TRACKING_URI") or base.tracking_uri
     uri = tracking_uri(base.tracking_uri)
     mlflow.set_tracking_uri(uri)
     parent = MlflowClient(uri).get_run(parent_run_id)
