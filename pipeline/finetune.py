@@ -10,7 +10,8 @@ and schedule. Its MLflow run is a child `finetune@ar_tokens` of the stage's run.
 per variant (`base.launcher: local`, `vla.devices: 1`) and enough cores for each variant's
 `vla.train.threads`, the variants train side by side, one process each; else one after the other
 (a GPU or multi-process run: each variant gets all the devices). A variant's result does not depend
-on which: its training is deterministic on a fixed thread count.
+on which: its training is deterministic on a fixed thread count. A variant that fails beside the
+default stops the default's training and fails the stage (a `last.ckpt` written so far resumes the next run).
 
 `--variant V` trains only variant V, as a stage of its own (`finetune_V`); `--parent-run ID` (what
 the stage starts for a variant side by side) logs it as a child of that run.
@@ -155,6 +156,38 @@ def start_beside(variant: str, parent_run_id: str, configured_uri: str | None):
     return subprocess.Popen(cmd, env=env)
 
 
+def failures(started, wait: bool = False) -> list[str]:
+    """The variants started beside this process that failed ("ar_tokens (exit code 1)"); with
+    ``wait``, once every one has ended."""
+    codes = [(v, proc.wait() if wait else proc.poll()) for v, proc in started]
+    return [f"{v} (exit code {code})" for v, code in codes if code]
+
+
+def watch(started, own: str):
+    """An event that is set while this process trains its own variant; when a variant beside it
+    fails meanwhile, a watcher thread interrupts that training, so the stage fails at once rather
+    than when its own training ends (its last.ckpt still resumes it)."""
+    import _thread
+    import threading
+
+    training = threading.Event()
+
+    def loop() -> None:
+        while True:
+            failed = failures(started)
+            if failed and training.is_set():
+                print(f"finetune: {', '.join(failed)} failed beside {own}: stopping {own}", file=sys.stderr)
+                _thread.interrupt_main()
+                return
+            if all(proc.poll() is not None for _, proc in started):
+                return
+            time.sleep(0.5)
+
+    if started:
+        threading.Thread(target=loop, name="finetune-beside-watch", daemon=True).start()
+    return training
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
@@ -222,15 +255,23 @@ def main(argv: list[str] | None = None) -> int:
         started = (
             [] if why else [(p.variant, start_beside(p.variant, run.info.run_id, configured_uri)) for p, _ in beside]
         )
+        training = watch(started, own.variant)
         try:
-            train(own, stage, base, extract, freeze, layout, seed, device, run)
+            training.set()
+            try:
+                train(own, stage, base, extract, freeze, layout, seed, device, run)
+            except (KeyboardInterrupt, SystemExit):  # Lightning turns the watcher's interrupt into exit(1)
+                if not failures(started):
+                    raise
+            finally:
+                training.clear()
             if why:
                 for p, name in beside:
                     with child_run(
                         name, base, logged(p.model_dump()), run.info.run_id, f"finetune@{p.variant}"
                     ) as child:
                         train(p, name, base, extract, freeze, layout, seed, device, child)
-            failed = [f"{v} (exit code {proc.wait()})" for v, proc in started if proc.wait()]
+            failed = failures(started, wait=True)
         finally:
             for _, proc in started:  # the stage failed: its side-by-side variants stop with it
                 if proc.poll() is None:

@@ -140,6 +140,9 @@ def test_a_failed_variant_fails_the_stage(tmp_path):
         pytest.skip("side by side needs 2 cores")
     data = write_dataset(tmp_path / "data", FrameFactory(), n_train=8, n_val=4)
     root = _project(tmp_path / "p", data, write_prior(tmp_path))
+    params = yaml.safe_load((root / "params.yaml").read_text())
+    params["vla"]["train"]["steps"] = 2000  # LaPla's own training: minutes, unless the failure stops it
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     (root / "models").mkdir()
     (root / "models" / "finetune_ar_tokens").write_text("not a folder\n")  # the variant cannot write here
     proc = _run(root)
@@ -147,7 +150,9 @@ def test_a_failed_variant_fails_the_stage(tmp_path):
     assert "finetune: the variants trained beside M3 failed: ar_tokens (exit code 1)" in proc.stderr, proc.stderr[
         -3000:
     ]
+    assert "finetune: ar_tokens (exit code 1) failed beside M3: stopping M3" in proc.stderr
     assert not (root / "reports" / "finetune" / "mlflow_run.json").exists()  # the stage recorded no success
+    assert not (root / "reports" / "finetune" / "metrics.json").exists()  # LaPla stopped before its end
     with sqlite3.connect(root / "mlflow.db") as db:
         statuses = dict(db.execute("SELECT name, status FROM runs").fetchall())
     assert statuses == {"finetune": "FAILED", "finetune@ar_tokens": "FAILED"}, statuses
