@@ -141,19 +141,12 @@ def train(params, stage: str, base, extract, freeze, layout, seed: int, device: 
     return metrics
 
 
-def start_beside(variant: str, parent_run_id: str, configured_uri: str | None):
-    """This script for ``variant`` in a process of its own, logging as a child of the stage's run.
-    ``configured_uri``: MLFLOW_TRACKING_URI as the stage found it (MLflow exports the resolved,
-    absolute one), so the variant's record names the URI as configured too."""
-    import os
+def start_beside(variant: str, parent_run_id: str):
+    """This script for ``variant`` in a process of its own, logging as a child of the stage's run."""
     import subprocess
 
-    env = dict(os.environ)
-    env.pop("MLFLOW_TRACKING_URI", None)
-    if configured_uri:
-        env["MLFLOW_TRACKING_URI"] = configured_uri
     cmd = [sys.executable, str(Path(__file__).resolve()), "--variant", variant, "--parent-run", parent_run_id]
-    return subprocess.Popen(cmd, env=env)
+    return subprocess.Popen(cmd)
 
 
 def failures(started, wait: bool = False) -> list[str]:
@@ -203,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
         base, extract, freeze, params = (load_section(s) for s in ("base", "extract", "freeze", "vla"))
         parts = [variant_params(params, args.variant)]
         for variant in args.beside:
-            if variant == params.variant or any(p.variant == variant for p, _ in parts):
+            if any(p.variant == variant for p, _ in parts):
                 raise ParamsError(f"--beside {variant}: trained already (vla.variant = {params.variant})")
             parts.append(variant_params(params, variant))
         from lapla.launch import resolve_device
@@ -248,13 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     if beside:
         how = "side by side, one process each" if not why else f"one after the other ({why})"
         print(f"finetune: {', '.join(p.variant for p, _ in parts)}: {how}")
-    import os
-
-    configured_uri = os.environ.get("MLFLOW_TRACKING_URI")  # before stage_run exports the resolved one
     with stage_run(stage, base, logged(own.model_dump())) as run:
-        started = (
-            [] if why else [(p.variant, start_beside(p.variant, run.info.run_id, configured_uri)) for p, _ in beside]
-        )
+        started = [] if why else [(p.variant, start_beside(p.variant, run.info.run_id)) for p, _ in beside]
         training = watch(started, own.variant)
         try:
             training.set()

@@ -13,16 +13,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import socket
 import sqlite3
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-import yaml
-from conftest import REPO, FrameFactory, repo_params, venv_env
-from test_vla_common import TINY_VLA, write_dataset, write_prior
+from conftest import FrameFactory
+from test_vla_common import finetune_project, run_finetune, write_dataset, write_prior
 
 pytestmark = pytest.mark.slow
 
@@ -30,40 +27,9 @@ CORES = len(os.sched_getaffinity(0))
 TIMING = {"train_seconds", "backbone_seconds", "stage_seconds"}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _project(root: Path, data: Path, prior: Path, launcher: str = "local", devices: int = 1) -> Path:
-    root.mkdir()
-    params = repo_params()
-    params["base"].update(launcher=launcher, tracking_uri="sqlite:///mlflow.db")
-    params["freeze"]["output"] = str(prior)
-    vla = json.loads(json.dumps(TINY_VLA))
-    vla.update(
-        data=str(data),
-        checkpoints="models/finetune",
-        output="models/planner",
-        devices=devices,
-        strategy="ddp" if devices > 1 else "auto",
-    )
-    vla["train"].update(steps=4, batch_size=4 // devices, threads=1)
-    params["vla"] = vla
-    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    return root
-
-
 def _run(root: Path, cores: set[int] | None = None) -> subprocess.CompletedProcess:
-    env = venv_env(
-        OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true", PYTHONWARNINGS="ignore", MASTER_PORT=str(_free_port())
-    )
-    for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "RANK", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK", "MASTER_ADDR"):
-        env.pop(var, None)
-    cmd = [sys.executable, "-m", "lapla.launch", str(REPO / "pipeline" / "finetune.py"), "--beside", "ar_tokens"]
     pin = (lambda: os.sched_setaffinity(0, cores)) if cores else None
-    return subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=500, preexec_fn=pin)
+    return run_finetune(root, "--beside", "ar_tokens", preexec_fn=pin)
 
 
 def _digest(path: Path) -> str:
@@ -86,7 +52,7 @@ def runs(tmp_path_factory):
         ("serial", "local", 1, {sorted(os.sched_getaffinity(0))[0]}),
         ("torchrun", "torchrun", 2, None),
     ):
-        root = _project(tmp / name, data, prior, launcher, devices)
+        root = finetune_project(tmp / name, data, prior, launcher, devices)
         proc = _run(root, cores)
         assert proc.returncode == 0, f"{name}:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
         out[name] = (root, proc)
@@ -139,10 +105,8 @@ def test_a_failed_variant_fails_the_stage(tmp_path):
     if CORES < 2:
         pytest.skip("side by side needs 2 cores")
     data = write_dataset(tmp_path / "data", FrameFactory(), n_train=8, n_val=4)
-    root = _project(tmp_path / "p", data, write_prior(tmp_path))
-    params = yaml.safe_load((root / "params.yaml").read_text())
-    params["vla"]["train"]["steps"] = 2000  # LaPla's own training: minutes, unless the failure stops it
-    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    # LaPla's own training: minutes, unless the failure stops it
+    root = finetune_project(tmp_path / "p", data, write_prior(tmp_path), steps=2000)
     (root / "models").mkdir()
     (root / "models" / "finetune_ar_tokens").write_text("not a folder\n")  # the variant cannot write here
     proc = _run(root)

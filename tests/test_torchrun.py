@@ -13,55 +13,16 @@ a per-sample mean and averages exactly.
 from __future__ import annotations
 
 import json
-import socket
 import sqlite3
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
-import yaml
-from conftest import REPO, FrameFactory, repo_params, venv_env
-from test_vla_common import TINY_VLA, write_dataset, write_prior
+from conftest import FrameFactory, venv_env
+from test_vla_common import finetune_project, run_finetune, write_dataset, write_prior
 
 GLOBAL_BATCH, STEPS = 4, 4  # 8 train frames: 2 steps an epoch, 2 epochs (validation after each)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _project(root: Path, data: Path, prior: Path, launcher: str, devices: int) -> Path:
-    root.mkdir()
-    params = repo_params()
-    params["base"].update(launcher=launcher, tracking_uri="sqlite:///mlflow.db")
-    params["freeze"]["output"] = str(prior)
-    vla = json.loads(json.dumps(TINY_VLA))
-    vla.update(
-        variant="M3_no_vqa",
-        data=str(data),
-        checkpoints="models/finetune",
-        output="models/planner",
-        devices=devices,
-        strategy="ddp" if devices > 1 else "auto",
-    )
-    vla["train"].update(steps=STEPS, batch_size=GLOBAL_BATCH // devices, threads=1)
-    params["vla"] = vla
-    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    return root
-
-
-def _run(root: Path) -> subprocess.CompletedProcess:
-    env = venv_env(
-        OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true", PYTHONWARNINGS="ignore", MASTER_PORT=str(_free_port())
-    )
-    for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "RANK", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK", "MASTER_ADDR"):
-        env.pop(var, None)
-    cmd = [sys.executable, "-m", "lapla.launch", str(REPO / "pipeline" / "finetune.py")]
-    return subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=400)
 
 
 @pytest.fixture(scope="module")
@@ -71,9 +32,9 @@ def runs(tmp_path_factory):
     prior = write_prior(tmp)
     out = {}
     for name, launcher, devices in (("one", "local", 1), ("two", "torchrun", 2)):
-        root = _project(tmp / name, data, prior, launcher, devices)
+        root = finetune_project(tmp / name, data, prior, launcher, devices, GLOBAL_BATCH, variant="M3_no_vqa")
         t0 = time.perf_counter()
-        proc = _run(root)
+        proc = run_finetune(root, timeout=400)
         print(f"{name} ({launcher}, {devices} process(es)): {time.perf_counter() - t0:.1f} s")
         assert proc.returncode == 0, f"{name}:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
         out[name] = (root, proc)

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -148,3 +152,55 @@ def assert_headed_along_travel(poses, tol: float = 0.05, min_step: float = 0.05)
                 assert abs(np.angle(np.exp(1j * (yaw - prev_yaw)))) < 1e-6, (plan, step, yaw)
             prev_xy, prev_yaw = np.array([x, y]), yaw
     return moving
+
+
+def finetune_project(
+    root: Path,
+    data: Path,
+    prior: Path,
+    launcher: str = "local",
+    devices: int = 1,
+    global_batch: int = 4,
+    steps: int = 4,
+    **vla,
+) -> Path:
+    """A scratch project for the finetune stage's real entry: the repo's params.yaml with TINY_VLA
+    (``vla`` overrides its top-level keys), ``data`` and ``prior``, ``steps`` of ``global_batch``
+    samples over ``devices`` processes, and a project-local SQLite tracking store."""
+    import yaml
+    from conftest import repo_params
+
+    root.mkdir()
+    params = repo_params()
+    params["base"].update(launcher=launcher, tracking_uri="sqlite:///mlflow.db")
+    params["freeze"]["output"] = str(prior)
+    raw = json.loads(json.dumps(TINY_VLA))
+    raw.update(
+        data=str(data),
+        checkpoints="models/finetune",
+        output="models/planner",
+        devices=devices,
+        strategy="ddp" if devices > 1 else "auto",
+        **vla,
+    )
+    raw["train"].update(steps=steps, batch_size=global_batch // devices, threads=1)
+    params["vla"] = raw
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    return root
+
+
+def run_finetune(root: Path, *args: str, preexec_fn=None, timeout: int = 500) -> subprocess.CompletedProcess:
+    """``python -m lapla.launch pipeline/finetune.py ARGS`` in ``root``: one torch thread, a free
+    rendezvous port, none of the caller's tracking, DVC or rank variables."""
+    from conftest import REPO, venv_env
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    env = venv_env(OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true", PYTHONWARNINGS="ignore", MASTER_PORT=str(port))
+    for var in ("MLFLOW_TRACKING_URI", "DVC_ROOT", "RANK", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK", "MASTER_ADDR"):
+        env.pop(var, None)
+    cmd = [sys.executable, "-m", "lapla.launch", str(REPO / "pipeline" / "finetune.py"), *args]
+    return subprocess.run(
+        cmd, cwd=root, env=env, capture_output=True, text=True, timeout=timeout, preexec_fn=preexec_fn
+    )

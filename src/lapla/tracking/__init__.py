@@ -177,7 +177,30 @@ def _pipeline_params() -> dict[str, str]:
         return {}
 
 
-_configured_uri: str | None = None  # the tracking URI as configured when this process's stage run opened
+# The tracking URI as configured when the stage's run opened (MLflow exports the resolved, absolute
+# one as MLFLOW_TRACKING_URI): child runs record this one, in the stage's process or in one it started.
+CONFIGURED_URI_ENV = "LAPLA_TRACKING_URI_CONFIGURED"
+
+
+def _log_params(params: Mapping) -> None:
+    items = list(flatten(params).items())
+    for i in range(0, len(items), 100):  # the REST API takes at most 100 params a call
+        mlflow.log_params(dict(items[i : i + 100]))
+
+
+@contextlib.contextmanager
+def _drained() -> Iterator[None]:
+    """Drain the run's training-loop loggers when the block ends: every batch lands before the run
+    ends; after an error, what can be kept is kept, and the error is never hidden."""
+    from lapla.tracking import logger
+
+    try:
+        yield
+    except BaseException:
+        with contextlib.suppress(Exception):
+            logger.drain()
+        raise
+    logger.drain()
 
 
 @contextlib.contextmanager
@@ -199,11 +222,10 @@ def stage_run(
     from mlflow.tracking import MlflowClient
 
     from lapla.tracking import lineage as lin
-    from lapla.tracking import logger, pipeline
+    from lapla.tracking import pipeline
 
-    global _configured_uri
     configured = os.environ.get("MLFLOW_TRACKING_URI") or base.tracking_uri  # before set_tracking_uri exports it
-    _configured_uri = configured  # for the child runs of this stage opened in this process
+    os.environ[CONFIGURED_URI_ENV] = configured
     uri = tracking_uri(base.tracking_uri)
     try:
         check_reachable(uri)
@@ -235,18 +257,11 @@ def stage_run(
             parent_run_id=parent_id,
             log_system_metrics=True,
         ) as run:
-            items = list(flatten(params).items())
-            for i in range(0, len(items), 100):  # the REST API takes at most 100 params a call
-                mlflow.log_params(dict(items[i : i + 100]))
+            _log_params(params)
             if lineage and lineage.deps:
                 client.log_inputs(run.info.run_id, datasets=lin.dataset_inputs(lineage.deps, "dvc.dep", rev))
-            try:
+            with _drained():
                 yield run
-            except BaseException:
-                with contextlib.suppress(Exception):  # keep what can be kept, but never hide the stage's error
-                    logger.drain()
-                raise
-            logger.drain()  # every training-loop batch lands before the run ends
         _record(Path(record_dir or Path(base.reports_dir) / stage), run, experiment_id, parent_id, configured)
         if lineage:
             outs = lineage.outs()
@@ -302,11 +317,9 @@ def child_run(
     :func:`stage_run` does (its parent: the stage's run)."""
     from mlflow.tracking import MlflowClient
 
-    from lapla.tracking import logger, pipeline
+    from lapla.tracking import pipeline
 
-    # as configured: the stage's in this process (MLflow has exported the resolved URI since), else
-    # the environment's (a process the stage started restores the stage's own)
-    configured = _configured_uri or os.environ.get("MLFLOW_TRACKING_URI") or base.tracking_uri
+    configured = os.environ.get(CONFIGURED_URI_ENV) or os.environ.get("MLFLOW_TRACKING_URI") or base.tracking_uri
     uri = tracking_uri(base.tracking_uri)
     mlflow.set_tracking_uri(uri)
     parent = MlflowClient(uri).get_run(parent_run_id)
@@ -326,16 +339,9 @@ def child_run(
         nested=True,
         log_system_metrics=True,
     ) as run:
-        items = list(flatten(params).items())
-        for i in range(0, len(items), 100):
-            mlflow.log_params(dict(items[i : i + 100]))
-        try:
+        _log_params(params)
+        with _drained():
             yield run
-        except BaseException:
-            with contextlib.suppress(Exception):
-                logger.drain()
-            raise
-        logger.drain()
     _record(Path(record_dir or Path(base.reports_dir) / name), run, experiment_id, parent_run_id, configured)
 
 
