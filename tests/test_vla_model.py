@@ -318,6 +318,37 @@ def test_visual_tokens_are_backbone_vocabulary(env):
     assert ids.shape[1] == 4 * side * (side + 1)
 
 
+def test_encode_rows_tokenises_each_distinct_view_once(env, monkeypatch):
+    """encode_rows runs the image tokenizer once per distinct view (a frame's current views come
+    back as the next frame's history views; every blank view is the same black image), and gives
+    the ids of tokenising every frame on its own."""
+    import lapla.vla.data as data
+    from lapla.vla.backbone import frame_images, visual_token_ids
+    from lapla.vla.data import encode_rows, read_rows
+
+    rows = read_rows(str(env["data"]), "train")[:6]
+    half = len(rows[0]["images"]) // 2  # history views first, then the current ones
+    for prev, row in zip(rows, rows[1:]):  # as extracted: the history frame is the previous frame
+        row["images"] = list(prev["images"][half:]) + list(row["images"][half:])
+    size, backbone = env["params"].backbone.image_size, env["backbone"]
+    tokenised = []
+
+    def counting(model, pixels):
+        tokenised.append(len(pixels))
+        return visual_token_ids(model, pixels)
+
+    monkeypatch.setattr(data, "visual_token_ids", counting)
+    for blank in (False, True):
+        tokenised.clear()
+        got = encode_rows(rows, backbone, size, 4, 6, blank=blank, chunk=4).visual_ids
+        one_by_one = torch.cat(
+            [visual_token_ids(backbone, frame_images(r["images"], size, blank)).view(1, -1) for r in rows]
+        )
+        assert torch.equal(got, one_by_one)
+        distinct = 1 if blank else len({bytes(im) for r in rows for im in r["images"]})
+        assert sum(tokenised) == distinct < sum(len(r["images"]) for r in rows)
+
+
 def test_params_validation_names_key_and_value():
     from lapla.config import ParamsError, validate_section
 

@@ -117,6 +117,18 @@ def _worker_init() -> None:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
 
 
+def settle_heap() -> None:
+    """Move every object alive now (the imported modules: MetaDrive, torch, gRPC) out of the
+    garbage collector's reach. MetaDrive's ``env.close`` runs ``gc.collect()`` twice, and over an
+    unfrozen heap of ~350 k objects that took 0.5 s per scenario, as long as its reset; frozen, it
+    scans only what the scenarios made since. What is collected, and so every rollout, is the same."""
+    import gc
+
+    importlib.import_module("metadrive.envs")
+    gc.collect()
+    gc.freeze()
+
+
 def drive_part(params, row: str, scenario_ids: list[str], gif_dir: str, progress: bool, position: int) -> dict:
     """Drive ``scenario_ids`` (in order) with row ``row`` in this process: its own planner server
     for a planner row. Returns {"scenarios": [(id, row dict, timing dict)], "planner",
@@ -131,6 +143,7 @@ def drive_part(params, row: str, scenario_ids: list[str], gif_dir: str, progress
     out = {"scenarios": [], "planner": None, "planner_digest": None, "server_start_s": 0.0}
 
     def drive_all(link):
+        settle_heap()
         bar = tqdm(
             [by_id[i] for i in scenario_ids],
             desc=f"eval_closed {row} [{position}]",

@@ -224,13 +224,67 @@ def visual_token_ids(model, pixels: torch.Tensor, chunk: int = 64) -> torch.Tens
     return torch.cat(out).long()
 
 
+class VisualTokenCache:
+    """The backbone-vocabulary ids of views already tokenised, by content (an LRU of ``size``
+    views). Every frame is seen twice, as the current frame and ``dt`` later as the history
+    frame: by a closed-loop or served planner (whose input checks also re-plan the same frames)
+    and in the extracted rows (:func:`lapla.vla.data.encode_rows`). So the image tokenizer, most
+    of a plan's time and of a fine-tune's set-up, runs once per view. A view's ids do not depend
+    on the other views it is tokenised with (the tokenizer encodes each image on its own)."""
+
+    def __init__(self, size: int = 64):
+        import collections
+        import threading
+
+        self.size, self.hits, self.misses = size, 0, 0
+        self._ids: collections.OrderedDict = collections.OrderedDict()
+        self._lock = threading.Lock()  # the server plans for concurrent sessions
+
+    @staticmethod
+    def key(image) -> bytes:
+        import hashlib
+
+        if isinstance(image, (bytes, bytearray, memoryview)):
+            return b"b" + hashlib.blake2b(bytes(image), digest_size=16).digest()
+        arr = np.ascontiguousarray(image)
+        return (
+            b"a" + hashlib.blake2b(repr((arr.shape, arr.dtype.str)).encode() + arr.tobytes(), digest_size=16).digest()
+        )
+
+    def ids(self, images: list, encode) -> torch.Tensor:
+        """(M, n) ids of ``images``; ``encode(list of images) -> (M', n)`` runs on the new ones."""
+        keys = [self.key(im) for im in images]
+        with self._lock:
+            found = {k: self._ids[k] for k in keys if k in self._ids}
+        new = [i for i, k in enumerate(keys) if k not in found]
+        if new:
+            unique = list(dict.fromkeys(keys[i] for i in new))
+            first = {k: next(i for i in new if keys[i] == k) for k in unique}
+            encoded = encode([images[first[k]] for k in unique])
+            found.update(zip(unique, encoded))
+        with self._lock:
+            self.hits += len(keys) - len(new)
+            self.misses += len(new)
+            for k in keys:
+                self._ids[k] = found[k]
+                self._ids.move_to_end(k)
+            while len(self._ids) > self.size:
+                self._ids.popitem(last=False)
+        return torch.stack([found[k] for k in keys])
+
+
 def parameter_count(model) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
+def view_array(image) -> np.ndarray:
+    """A view as stored (encoded bytes) or as an (H, W, 3) uint8 array -> the array."""
+    return decode_image(image) if isinstance(image, (bytes, bytearray, memoryview)) else np.asarray(image)
+
+
 def frame_images(images: list, image_size: int, blank: bool = False) -> torch.Tensor:
     """A frame's (H+1)*C views (encoded bytes or (H, W, 3) uint8 arrays) -> pixels (M, 3, S, S)."""
-    arrays = [decode_image(im) if isinstance(im, (bytes, bytearray, memoryview)) else np.asarray(im) for im in images]
+    arrays = [view_array(im) for im in images]
     if blank:
         arrays = [np.zeros_like(a) for a in arrays]
     return to_pixels(arrays, image_size)

@@ -18,7 +18,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from lapla.data.route import ROUTE_POINTS
 from lapla.data.shards import iter_frames
-from lapla.vla.backbone import frame_images, visual_token_ids
+from lapla.vla.backbone import VisualTokenCache, frame_images, view_array, visual_token_ids
 from lapla.vla.sequence import IGNORE, history_features, vqa_tokens
 
 COLUMNS = [
@@ -71,11 +71,21 @@ def encode_rows(
     blank: bool = False,
     chunk: int = 16,
 ) -> Encoded:
+    """The rows' model inputs; each distinct view is tokenised once (:class:`VisualTokenCache`:
+    a frame's views come back as the next frame's history views), the same ids as one by one.
+    ``blank``: every view black (the camera check)."""
+    cache = VisualTokenCache(size=max(1, sum(len(r["images"]) for r in rows)))
+
+    def encode(views: list) -> torch.Tensor:
+        return visual_token_ids(backbone, frame_images(views, image_size))
+
     vis = []
     for s in range(0, len(rows), chunk):
         part = rows[s : s + chunk]
-        px = torch.cat([frame_images(r["images"], image_size, blank) for r in part])
-        vis.append(visual_token_ids(backbone, px).view(len(part), -1))
+        views = [im for r in part for im in r["images"]]
+        if blank:
+            views = [np.zeros_like(view_array(im)) for im in views]
+        vis.append(cache.ids(views, encode).view(len(part), -1))
     p, f = history_steps + 1, future_steps
     return Encoded(
         sample_id=[r["sample_id"] for r in rows],

@@ -33,6 +33,7 @@ import torch
 from safetensors.torch import save_file
 
 from lapla.io import atomic_directory, load_safetensors
+from lapla.vla.backbone import VisualTokenCache
 
 TRAINED, CONFIG = "trained.safetensors", "config.json"
 
@@ -106,54 +107,6 @@ def resolve_planner(planner: str | Path) -> Path:
     if not found:
         raise FileNotFoundError(f"{text}: its artifacts hold no planner (no folder with {CONFIG} and {TRAINED})")
     return min(found, key=lambda p: len(p.parts))
-
-
-class VisualTokenCache:
-    """The backbone-vocabulary ids of views already tokenised, by content (an LRU of ``size``
-    views). A closed-loop or served planner sees each frame twice, as the current frame and
-    ``dt`` later as the history frame, and the input checks re-plan the same frames: the image
-    tokenizer, most of a plan's time, runs once per view. A view's ids do not depend on the
-    other views it is tokenised with (the tokenizer encodes each image on its own)."""
-
-    def __init__(self, size: int = 64):
-        import collections
-        import threading
-
-        self.size, self.hits, self.misses = size, 0, 0
-        self._ids: collections.OrderedDict = collections.OrderedDict()
-        self._lock = threading.Lock()  # the server plans for concurrent sessions
-
-    @staticmethod
-    def key(image) -> bytes:
-        import hashlib
-
-        if isinstance(image, (bytes, bytearray, memoryview)):
-            return b"b" + hashlib.blake2b(bytes(image), digest_size=16).digest()
-        arr = np.ascontiguousarray(image)
-        return (
-            b"a" + hashlib.blake2b(repr((arr.shape, arr.dtype.str)).encode() + arr.tobytes(), digest_size=16).digest()
-        )
-
-    def ids(self, images: list, encode) -> torch.Tensor:
-        """(M, n) ids of ``images``; ``encode(list of images) -> (M', n)`` runs on the new ones."""
-        keys = [self.key(im) for im in images]
-        with self._lock:
-            found = {k: self._ids[k] for k in keys if k in self._ids}
-        new = [i for i, k in enumerate(keys) if k not in found]
-        if new:
-            unique = list(dict.fromkeys(keys[i] for i in new))
-            first = {k: next(i for i in new if keys[i] == k) for k in unique}
-            encoded = encode([images[first[k]] for k in unique])
-            found.update(zip(unique, encoded))
-        with self._lock:
-            self.hits += len(keys) - len(new)
-            self.misses += len(new)
-            for k in keys:
-                self._ids[k] = found[k]
-                self._ids.move_to_end(k)
-            while len(self._ids) > self.size:
-                self._ids.popitem(last=False)
-        return torch.stack([found[k] for k in keys])
 
 
 class Planner:
