@@ -288,7 +288,7 @@ stages:
   eval_closed:                     # closed loop: one shard of one row (a planner through `lapla serve`, or the IDM expert)
     matrix:
       planner: [lapla, ar_tokens, constant_velocity, ego_mlp, expert]   # the keys of eval_closed.planners, then expert
-      shard: [0, 1]                         # 0 .. eval_closed.shards - 1 (the merge checks every one)
+      shard: [0]                            # 0 .. eval_closed.shards - 1 (the merge checks every one)
     cmd: python pipeline/eval_closed.py ${item.planner} ${item.shard}
     deps:
       - src/lapla/__init__.py

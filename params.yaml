@@ -147,7 +147,7 @@ eval_closed:                       # closed loop: MetaDrive + rig, the planner t
     constant_velocity: models/baselines/constant_velocity  # the floor (eval_open's baselines, exported)
     ego_mlp: models/baselines/ego_mlp
   default: lapla                   # its aggregate is metrics.json's closed_loop
-  shards: 2                        # must match dvc.yaml's eval_closed matrix (shard: 0..1)
+  shards: 1                        # must match dvc.yaml's eval_closed matrix (shard: [0]); more shards: each a stage a run can redo alone, ~16 s more per row on 2 cores
   workers: 2                       # processes per shard, each its own MetaDrive env and planner server (same rows for any number)
   replan_hz: 2.0                   # drive calls per simulated second (divides 10 Hz)
   controller:                      # pure pursuit + speed PID (lapla.closed_loop.controller)

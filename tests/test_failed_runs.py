@@ -29,7 +29,7 @@ BAD = {
     "finetune": ("vla.train.steps", "two hundred"),
     "eval_open": ("eval_open.plot_frames", "x"),
     "eval_closed@lapla-0": ("eval_closed.replan_hz", "fast"),
-    "eval_closed@expert-1": ("eval_closed.replan_hz", "fast"),
+    "eval_closed@expert-0": ("eval_closed.replan_hz", "fast"),
     "eval_closed_report": ("eval_closed.replan_hz", "fast"),
     "register": ("register.alias", ""),
     "promote": ("promote.gates.max_open_l2_3s", "x"),

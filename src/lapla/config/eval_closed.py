@@ -35,7 +35,7 @@ class Params(Section):
     scenarios: str = "configs/scenarios/closed_loop_v1.yaml"  # the versioned scenario file
     planners: dict[str, str] = {"lapla": "models/planner", "ar_tokens": "models/planner_ar_tokens"}
     default: str = "lapla"  # the planner whose aggregate is metrics.json's closed_loop (and MLflow's)
-    shards: PosInt = 2  # the dvc.yaml matrix lists shard ids 0 .. shards - 1
+    shards: PosInt = 1  # the dvc.yaml matrix lists shard ids 0 .. shards - 1
     workers: int = Field(2, ge=1, le=64)  # processes per shard (own env and server each); rows do not depend on it
     replan_hz: float = Field(2.0, gt=0, le=10)  # must divide the simulator's 10 Hz
     controller: ControllerParams = ControllerParams()

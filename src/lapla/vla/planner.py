@@ -33,7 +33,6 @@ import torch
 from safetensors.torch import save_file
 
 from lapla.io import atomic_directory, load_safetensors
-from lapla.vla.backbone import VisualTokenCache
 
 TRAINED, CONFIG = "trained.safetensors", "config.json"
 
@@ -112,6 +111,8 @@ def resolve_planner(planner: str | Path) -> Path:
 class Planner:
     def __init__(self, model, params, layout, backbone, config: dict):
         self.model, self.params, self.layout, self.backbone, self.config = model, params, layout, backbone, config
+        from lapla.vla.backbone import VisualTokenCache
+
         self.tokens = VisualTokenCache(size=8 * (layout.history_frames + 1) * len(layout.cameras))
 
     @classmethod
