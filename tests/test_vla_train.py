@@ -223,10 +223,13 @@ def test_planner_tokenises_each_view_once(setup, trained):
     arrays[0][0, 0, 0] ^= 1
     planner.batch({**obs, "images": arrays})
     assert (planner.tokens.hits - hits, planner.tokens.misses - misses) == (n - 1, 1)
-    # the blank check bypasses the cache, and the cache keeps at most its size
-    before = (planner.tokens.hits, planner.tokens.misses)
-    planner.plan(obs, blank=True)
-    assert (planner.tokens.hits, planner.tokens.misses) == before
+    # the blank check: every black view is the same view, tokenised once; the same ids as without
+    # the cache; and the cache keeps at most its size
+    blank_ids = visual_token_ids(planner.backbone, frame_images(frames[0].images, size, blank=True)).view(1, -1)
+    hits, misses = planner.tokens.hits, planner.tokens.misses
+    assert torch.equal(planner.batch(obs, blank=True)["visual_ids"], blank_ids)
+    planner.plan({**obs, "images": frames[1].images}, blank=True)
+    assert (planner.tokens.hits - hits, planner.tokens.misses - misses) == (2 * n - 1, 1)
     assert len(planner.tokens._ids) <= planner.tokens.size
 
 
