@@ -188,7 +188,7 @@ def test_two_fits_from_scratch_write_the_same_backbone_and_weights(setup):
     assert "seconds" not in json.loads((dirs[0] / "backbone" / "lapla_backbone.json").read_text())["vq_pretrain"]
 
 
-def test_planner_tokenises_each_view_once(setup, trained):
+def test_planner_tokenises_each_view_once(setup, trained, monkeypatch):
     """The visual-token cache: a frame's views seen again (as the history frame, or re-planned by an
     input check) are not tokenised again, and the ids (so the plans) equal uncached tokenising."""
     from lapla.data.images import decode_image
@@ -225,11 +225,16 @@ def test_planner_tokenises_each_view_once(setup, trained):
     assert (planner.tokens.hits - hits, planner.tokens.misses - misses) == (n - 1, 1)
     # the blank check: every black view is the same view, tokenised once; the same ids as without
     # the cache; and the cache keeps at most its size
+    import lapla.vla.backbone as backbone
+
     blank_ids = visual_token_ids(planner.backbone, frame_images(frames[0].images, size, blank=True)).view(1, -1)
-    hits, misses = planner.tokens.hits, planner.tokens.misses
+    tokenised = []
+    monkeypatch.setattr(
+        backbone, "visual_token_ids", lambda m, px: tokenised.append(len(px)) or visual_token_ids(m, px)
+    )
     assert torch.equal(planner.batch(obs, blank=True)["visual_ids"], blank_ids)
     planner.plan({**obs, "images": frames[1].images}, blank=True)
-    assert (planner.tokens.hits - hits, planner.tokens.misses - misses) == (2 * n - 1, 1)
+    assert tokenised == [1]  # one black view, tokenised once for both frames
     assert len(planner.tokens._ids) <= planner.tokens.size
 
 
