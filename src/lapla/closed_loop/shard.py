@@ -121,7 +121,9 @@ def settle_heap() -> None:
     """Move every object alive now (the imported modules: MetaDrive, torch, gRPC) out of the
     garbage collector's reach. MetaDrive's ``env.close`` runs ``gc.collect()`` twice, and over an
     unfrozen heap of ~350 k objects that took 0.5 s per scenario, as long as its reset; frozen, it
-    scans only what the scenarios made since. What is collected, and so every rollout, is the same."""
+    scans only what the scenarios made since. The frozen objects are never collected (they live as
+    long as the worker anyway); the rollouts do not depend on when garbage is collected (the same
+    rows with and without)."""
     import gc
 
     importlib.import_module("metadrive.envs")
