@@ -282,9 +282,12 @@ def view_array(image) -> np.ndarray:
     return decode_image(image) if isinstance(image, (bytes, bytearray, memoryview)) else np.asarray(image)
 
 
+def black_views(images: list) -> list[np.ndarray]:
+    """Every view black, each of its own shape (the camera-use check)."""
+    return [np.zeros_like(view_array(im)) for im in images]
+
+
 def frame_images(images: list, image_size: int, blank: bool = False) -> torch.Tensor:
     """A frame's (H+1)*C views (encoded bytes or (H, W, 3) uint8 arrays) -> pixels (M, 3, S, S)."""
-    arrays = [view_array(im) for im in images]
-    if blank:
-        arrays = [np.zeros_like(a) for a in arrays]
+    arrays = black_views(images) if blank else [view_array(im) for im in images]
     return to_pixels(arrays, image_size)

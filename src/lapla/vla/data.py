@@ -18,7 +18,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from lapla.data.route import ROUTE_POINTS
 from lapla.data.shards import iter_frames
-from lapla.vla.backbone import VisualTokenCache, frame_images, view_array, visual_token_ids
+from lapla.vla.backbone import VisualTokenCache, black_views, frame_images, visual_token_ids
 from lapla.vla.sequence import IGNORE, history_features, vqa_tokens
 
 COLUMNS = [
@@ -84,7 +84,7 @@ def encode_rows(
         part = rows[s : s + chunk]
         views = [im for r in part for im in r["images"]]
         if blank:
-            views = [np.zeros_like(view_array(im)) for im in views]
+            views = black_views(views)
         vis.append(cache.ids(views, encode).view(len(part), -1))
     p, f = history_steps + 1, future_steps
     return Encoded(

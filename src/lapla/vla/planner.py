@@ -147,7 +147,7 @@ class Planner:
     def batch(self, observation: dict, blank: bool = False) -> dict:
         from lapla.data.route import ROUTE_POINTS
         from lapla.data.schema import COMMANDS
-        from lapla.vla.backbone import frame_images, view_array, visual_token_ids
+        from lapla.vla.backbone import black_views, frame_images, visual_token_ids
         from lapla.vla.sequence import history_features
 
         lay = self.layout
@@ -163,7 +163,7 @@ class Planner:
         cmd = observation["command"]
         cmd = COMMANDS.index(cmd) if isinstance(cmd, str) else int(cmd)
         size = self.params.backbone.image_size
-        views = [np.zeros_like(view_array(im)) for im in images] if blank else list(images)  # blank: every view black
+        views = black_views(images) if blank else list(images)
         ids = self.tokens.ids(views, lambda new: visual_token_ids(self.backbone, frame_images(new, size)))
         route = observation.get("route")
         route_valid = route is not None and bool(observation.get("route_valid", True))
