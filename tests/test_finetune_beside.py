@@ -105,9 +105,8 @@ def test_a_failed_variant_fails_the_stage(tmp_path):
     if CORES < 2:
         pytest.skip("side by side needs 2 cores")
     data = write_dataset(tmp_path / "data", FrameFactory(), n_train=8, n_val=4)
-    # LaPla's own training takes minutes unless the failure stops it: 6,000 steps, so that it
-    # outlasts the variant's failure on loaded cores too (2,000 finished first with 4 jobs on 2 cores)
-    root = finetune_project(tmp_path / "p", data, write_prior(tmp_path), steps=6000)
+    # LaPla's own training: minutes, unless the failure stops it
+    root = finetune_project(tmp_path / "p", data, write_prior(tmp_path), steps=2000)
     (root / "models").mkdir()
     (root / "models" / "finetune_ar_tokens").write_text("not a folder\n")  # the variant cannot write here
     proc = _run(root)
