@@ -86,9 +86,10 @@ def side_by_side(params, device: str, variants: int) -> str:
     return ""
 
 
-def train(params, stage: str, base, extract, freeze, layout, seed: int, device: str, run) -> dict:
+def train(params, stage: str, base, extract, freeze, layout, seed: int, device: str, run, callbacks=()) -> dict:
     """Train (or resume) one variant, export its planner, write reports/<stage>/metrics.json; its
-    metrics. ``run``: this variant's MLflow run on rank 0, its run id (broadcast) on the others."""
+    metrics. ``run``: this variant's MLflow run on rank 0, its run id (broadcast) on the others;
+    ``callbacks``: more Lightning callbacks for its trainer."""
     import mlflow
     from lightning.pytorch.loggers import MLFlowLogger
 
@@ -106,7 +107,7 @@ def train(params, stage: str, base, extract, freeze, layout, seed: int, device: 
         return {}
     broadcast_object(run.info.run_id)
     logger = lightning_logger(run)  # async + buffered: a tracking outage never stops training
-    result = fit_vla(params, layout, freeze.output, seed, logger=logger, accelerator=device)
+    result = fit_vla(params, layout, freeze.output, seed, logger=logger, callbacks=callbacks, accelerator=device)
     counts = result.counts
     mlflow.log_params({f"vla.parameters.{k}": v for k, v in counts.items()})
     if result.checkpoint_rejected:  # a last.ckpt that did not load safely was set aside
@@ -156,29 +157,28 @@ def failures(started, wait: bool = False) -> list[str]:
     return [f"{v} (exit code {code})" for v, code in codes if code]
 
 
-def watch(started, own: str):
-    """An event that is set while this process trains its own variant; when a variant beside it
-    fails meanwhile, a watcher thread interrupts that training, so the stage fails at once rather
-    than when its own training ends (its last.ckpt still resumes it)."""
-    import _thread
-    import threading
+class BesideFailed(Exception):
+    """A variant trained beside this process failed; this process's own training stops with it."""
 
-    training = threading.Event()
 
-    def loop() -> None:
-        while True:
+def stop_when_beside_fails(started, own: str):
+    """A Lightning callback that ends this process's own training at its next batch once a variant
+    started beside it has failed, so the stage fails at once rather than when its own training ends
+    (its last.ckpt still resumes it). It polls the variants' processes, with no signal: a stage run
+    in the background (``nohup dvc repro &``) ignores SIGINT, and an interrupt can land where it is
+    swallowed."""
+    import lightning.pytorch as L
+
+    class StopWhenBesideFails(L.Callback):
+        def check(self, *_) -> None:
             failed = failures(started)
-            if failed and training.is_set():
+            if failed:
                 print(f"finetune: {', '.join(failed)} failed beside {own}: stopping {own}", file=sys.stderr)
-                _thread.interrupt_main()
-                return
-            if all(proc.poll() is not None for _, proc in started):
-                return
-            time.sleep(0.5)
+                raise BesideFailed(", ".join(failed))
 
-    if started:
-        threading.Thread(target=loop, name="finetune-beside-watch", daemon=True).start()
-    return training
+        on_fit_start = on_train_batch_end = on_validation_batch_end = check
+
+    return StopWhenBesideFails()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -243,16 +243,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"finetune: {', '.join(p.variant for p, _ in parts)}: {how}")
     with stage_run(stage, base, logged(own.model_dump())) as run:
         started = [] if why else [(p.variant, start_beside(p.variant, run.info.run_id)) for p, _ in beside]
-        training = watch(started, own.variant)
+        stop = [stop_when_beside_fails(started, own.variant)] if started else []
         try:
-            training.set()
             try:
-                train(own, stage, base, extract, freeze, layout, seed, device, run)
-            except (KeyboardInterrupt, SystemExit):  # Lightning turns the watcher's interrupt into exit(1)
-                if not failures(started):
-                    raise
-            finally:
-                training.clear()
+                train(own, stage, base, extract, freeze, layout, seed, device, run, callbacks=stop)
+            except BesideFailed:
+                pass  # the stage fails below, naming the variants
             if why:
                 for p, name in beside:
                     with child_run(

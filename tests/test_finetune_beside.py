@@ -11,8 +11,10 @@ variants cannot go side by side); "torchrun" is 2 DDP processes, where each rank
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
+import signal
 import sqlite3
 import subprocess
 from pathlib import Path
@@ -27,9 +29,18 @@ CORES = len(os.sched_getaffinity(0))
 TIMING = {"train_seconds", "backbone_seconds", "stage_seconds"}
 
 
-def _run(root: Path, cores: set[int] | None = None) -> subprocess.CompletedProcess:
-    pin = (lambda: os.sched_setaffinity(0, cores)) if cores else None
+def _run(root: Path, cores: set[int] | None = None, preexec_fn=None) -> subprocess.CompletedProcess:
+    pin = (lambda: os.sched_setaffinity(0, cores)) if cores else preexec_fn
     return run_finetune(root, "--beside", "ar_tokens", preexec_fn=pin)
+
+
+def _stage():
+    from conftest import REPO
+
+    spec = importlib.util.spec_from_file_location("finetune_stage", REPO / "pipeline" / "finetune.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def _digest(path: Path) -> str:
@@ -109,7 +120,7 @@ def test_a_failed_variant_fails_the_stage(tmp_path):
     root = finetune_project(tmp_path / "p", data, write_prior(tmp_path), steps=2000)
     (root / "models").mkdir()
     (root / "models" / "finetune_ar_tokens").write_text("not a folder\n")  # the variant cannot write here
-    proc = _run(root)
+    proc = _run(root, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))  # as `nohup dvc repro &`
     assert proc.returncode != 0
     assert "finetune: the variants trained beside M3 failed: ar_tokens (exit code 1)" in proc.stderr, proc.stderr[
         -3000:
@@ -121,3 +132,25 @@ def test_a_failed_variant_fails_the_stage(tmp_path):
         statuses = dict(db.execute("SELECT name, status FROM runs").fetchall())
     assert statuses == {"finetune": "FAILED", "finetune@ar_tokens": "FAILED"}, statuses
     assert (root / "models" / "finetune_ar_tokens").read_text() == "not a folder\n"
+
+
+def test_the_stop_polls_the_variants_and_needs_no_signal():
+    """The callback that stops the default's training raises at its next batch once a variant has
+    failed, and not while the variants run or after they succeed."""
+    import sys
+
+    stage = _stage()
+    ok = subprocess.Popen([sys.executable, "-c", "pass"])
+    running = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        ok.wait()
+        stop = stage.stop_when_beside_fails([("ok", ok), ("running", running)], "M3")
+        stop.on_train_batch_end(None, None, None, None, 0)  # nothing failed yet
+        running.kill()
+        running.wait()
+        with pytest.raises(stage.BesideFailed, match=f"running \\(exit code {-signal.SIGKILL}\\)"):
+            stop.on_train_batch_end(None, None, None, None, 1)
+        with pytest.raises(stage.BesideFailed):
+            stop.on_fit_start(None, None)
+    finally:
+        running.kill()
