@@ -17,6 +17,7 @@ import os
 import signal
 import sqlite3
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -29,9 +30,8 @@ CORES = len(os.sched_getaffinity(0))
 TIMING = {"train_seconds", "backbone_seconds", "stage_seconds"}
 
 
-def _run(root: Path, cores: set[int] | None = None, preexec_fn=None) -> subprocess.CompletedProcess:
-    pin = (lambda: os.sched_setaffinity(0, cores)) if cores else preexec_fn
-    return run_finetune(root, "--beside", "ar_tokens", preexec_fn=pin)
+def _run(root: Path, preexec_fn=None) -> subprocess.CompletedProcess:
+    return run_finetune(root, "--beside", "ar_tokens", preexec_fn=preexec_fn)
 
 
 def _stage():
@@ -64,7 +64,7 @@ def runs(tmp_path_factory):
         ("torchrun", "torchrun", 2, None),
     ):
         root = finetune_project(tmp / name, data, prior, launcher, devices)
-        proc = _run(root, cores)
+        proc = _run(root, (lambda cores=cores: os.sched_setaffinity(0, cores)) if cores else None)
         assert proc.returncode == 0, f"{name}:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
         out[name] = (root, proc)
     return out
@@ -137,8 +137,6 @@ def test_a_failed_variant_fails_the_stage(tmp_path):
 def test_the_stop_polls_the_variants_and_needs_no_signal():
     """The callback that stops the default's training raises at its next batch once a variant has
     failed, and not while the variants run or after they succeed."""
-    import sys
-
     stage = _stage()
     ok = subprocess.Popen([sys.executable, "-c", "pass"])
     running = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
