@@ -457,3 +457,29 @@ def test_visual_token_dropout_masks_tokens_in_training_only(env_default):
     finally:
         model.params = env_default["params"]
         model.eval()
+
+
+def test_plan_frame_route_warps_the_decoded_plan_along_the_route(env_default):
+    from lapla.vla.heads import with_heading
+    from lapla.vla.route_frame import route_to_ego
+
+    model, batch = env_default["model"], dict(env_default["batch"])
+    model.eval()
+    valid = batch["route_valid"].clone()
+    valid[0] = True
+    valid[1:] = False  # one sample with a route, the rest without
+    batch = dict(
+        batch, route_valid=valid, route=batch["route"] + torch.tensor([0.0, 3.0]) * torch.arange(12)[:, None] / 11
+    )
+    route_params = env_default["params"].model_copy(update={"plan_frame": "route"})
+    try:
+        with torch.no_grad():
+            ego = model(batch)["candidates"]
+            model.params = route_params
+            warped = model(batch)["candidates"]
+    finally:
+        model.params = env_default["params"]
+    torch.testing.assert_close(warped, with_heading(route_to_ego(ego[..., :2], batch["route"], valid)))
+    torch.testing.assert_close(warped[1:], ego[1:])  # no route: the ego frame
+    assert not torch.allclose(warped[:1], ego[:1])
+    assert_headed_along_travel(warped)

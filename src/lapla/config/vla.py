@@ -89,6 +89,8 @@ class Params(Section):
     # of the language model (the embedded random backbone: frozen random weights cannot route the conditioning)
     route_tokens: int = Field(8, ge=0, le=ROUTE_POINTS)  # beyond the paper: route points 5, 10, .. m ahead as
     # tokens (lapla.data.route); 0 = the paper's navigation command only
+    plan_frame: Literal["ego", "route"] = "ego"  # beyond the paper: route = the decoded plan is (arc length,
+    # left offset) along the route and warped into the ego frame (lapla.vla.route_frame); ego = the paper
     select: Literal["score", "medoid", "mean", "first"] = "score"  # which candidate `plan` returns
     smooth_l1_beta: float = Field(0.5, gt=0, le=10)
     vqa_weight: float = Field(0.1, ge=0, le=100)  # lambda

@@ -19,7 +19,8 @@ from peft import LoraConfig, inject_adapter_in_model
 from torch import nn
 
 from lapla.vla.backbone import adapter
-from lapla.vla.heads import MLP, Perturbation, waypoints
+from lapla.vla.heads import MLP, Perturbation, waypoints, with_heading
+from lapla.vla.route_frame import route_to_ego
 from lapla.vla.sequence import SequenceLayout, instruction_table
 
 M1_FEATURE_SCALE = (5.0, 5.0, 1.0)  # M1 (no prior): the history features' scale into phi_hist
@@ -138,6 +139,14 @@ class LaPlaModel(nn.Module):
         """Latents (B, N, T, d_z) -> per-step features through the frozen prior decoder."""
         return self.prior.decode(z)
 
+    def plan_in_ego_frame(self, candidates: torch.Tensor, batch: dict) -> torch.Tensor:
+        """``vla.plan_frame: route``: (B, N, T, 3) candidates whose positions are (arc length, left
+        offset) along the batch's route -> ego-frame poses (:mod:`lapla.vla.route_frame`)."""
+        xy = route_to_ego(
+            candidates[..., :2], batch["route"].to(candidates.device), batch["route_valid"].to(candidates.device)
+        )
+        return with_heading(xy)
+
     def context(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """Embeddings and mask of the conditioning [V, A, R, N]: visual tokens, phi_hist of the
         history latents, phi_route of the route points (masked out where the route is invalid),
@@ -184,7 +193,10 @@ class LaPlaModel(nn.Module):
         qs = self.seq.query_start
         hq = h[:, qs : qs + self.T]
         hq_heads = hq.to(self.queries.dtype)  # the heads' dtype: float32, or bf16 under DeepSpeed's bf16 mode
-        out = {"candidates": self.decode(hq_heads), "query_states": hq}
+        candidates = self.decode(hq_heads)
+        if self.params.plan_frame == "route":  # beyond the paper: the decoded plan is in route coordinates
+            candidates = self.plan_in_ego_frame(candidates, batch)
+        out = {"candidates": candidates, "query_states": hq}
         if hasattr(self, "phi_score"):  # on detached states: the selector never steers the plan itself
             out["scores"] = self.phi_score(hq_heads.mean(1).detach())
         if use_vqa:
