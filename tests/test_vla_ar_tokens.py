@@ -282,3 +282,39 @@ def test_vocabularies_of_both_corpora_and_their_reconstruction_ade(env):
     assert env["params"].kdisk_corpus == "prior"
     book = fit_vocabulary(result.train_enc, env["params"].kdisk_size, 0, "prior", corpus, env["layout"])
     np.testing.assert_allclose(result.model.codebook.numpy(), book, atol=1e-6)
+
+
+def test_plan_frame_route_tokenises_the_route_frame_future_and_warps_the_decoded_plan(env):
+    """vla.plan_frame: route on the baseline, as on LaPla: its targets are the tokens of the
+    future read along the route, and its greedy plan is warped back into the ego frame."""
+    from lapla.vla.ar_tokens import encode_codes
+    from lapla.vla.heads import with_heading
+    from lapla.vla.route_frame import ego_to_route, route_to_ego
+
+    model, _ = _fresh(env)
+    model.eval()
+    batch = dict(env["batch"])
+    bend = torch.tensor([0.0, 4.0]) * (torch.arange(12, dtype=torch.float32)[:, None] / 11) ** 2
+    batch["route"] = batch["route"] + bend  # a left curve
+    batch["route_valid"] = torch.ones_like(batch["route_valid"])
+    ego_codes, _ = model.action_targets(batch)
+    with torch.no_grad():
+        ego = model(batch)
+    model.params = env["params"].model_copy(update={"plan_frame": "route"})
+    try:
+        codes, _ = model.action_targets(batch)
+        with torch.no_grad():
+            warped = model(batch)
+    finally:
+        model.params = env["params"]
+    fut = batch["future"].double()
+    route_future = with_heading(ego_to_route(fut[..., :2], batch["route"].double(), batch["route_valid"]))
+    expected = encode_codes(route_future.numpy(), model.codebook.numpy())
+    assert torch.equal(codes, torch.from_numpy(expected).to(codes.dtype))
+    assert not torch.equal(codes, ego_codes)
+    assert torch.equal(warped["tokens"], ego["tokens"])  # the same greedy tokens, read in another frame
+    torch.testing.assert_close(
+        warped["candidates"],
+        with_heading(route_to_ego(ego["candidates"][..., :2], batch["route"], batch["route_valid"])),
+    )
+    assert_headed_along_travel(warped["candidates"])

@@ -65,3 +65,27 @@ def test_the_warp_is_differentiable_along_the_tangent_and_the_normal():
         atol=0.03,
         rtol=0,
     )
+
+
+@pytest.mark.parametrize("radius", [8.0, 12.0, 25.0, 1e4])
+@pytest.mark.parametrize("offset", [0.0, 1.0, -2.0])
+def test_ego_to_route_inverts_the_warp_even_on_a_route_that_loops(radius, offset):
+    """An 8 m circle closes within the 60 m of route points: the progress window keeps each
+    waypoint on its own lap."""
+    from lapla.vla.route_frame import ego_to_route, route_to_ego
+
+    s = torch.linspace(-2.0, 60.0, 12, dtype=torch.float64)
+    plan = torch.stack([s, torch.full_like(s, offset)], -1)[None]
+    route, valid = circle_route(radius), torch.tensor([True])
+    torch.testing.assert_close(ego_to_route(route_to_ego(plan, route, valid), route, valid), plan)
+
+
+def test_ego_to_route_of_a_batch_leaves_samples_without_a_route_in_the_ego_frame():
+    from lapla.vla.route_frame import ego_to_route
+
+    route = torch.cat([circle_route(15.0), circle_route(-15.0)]).float()  # a left and a right turn
+    xy = torch.tensor([[[4.0, 0.5], [9.0, 2.0]]]).expand(2, -1, -1)
+    out = ego_to_route(xy, route, torch.tensor([True, False]))
+    torch.testing.assert_close(out[1], xy[1])
+    assert out[0, 1, 1] < 1.0  # left of the ego's heading, but right of the left-turning route
+    assert abs(out[0, 1, 0] - 9.2) < 0.2  # arc length about the distance

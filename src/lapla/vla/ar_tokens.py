@@ -43,6 +43,7 @@ from lapla.prior import kdisk
 from lapla.vla.backbone import adapter
 from lapla.vla.heads import with_heading
 from lapla.vla.model import LaPlaModel
+from lapla.vla.route_frame import ego_to_route
 from lapla.vla.sequence import IGNORE
 
 RESERVED = "<|lapla_reserved_{:06d}|>"
@@ -236,7 +237,11 @@ class ARTokensModel(LaPlaModel):
 
     def action_targets(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """Codebook indices (B, T) of the ground-truth future and the validity of each step."""
-        fut = batch["future"].detach().cpu().double().numpy()
+        fut = batch["future"].detach()
+        if self.params.plan_frame == "route":  # the same output frame as LaPla's: tokens of the route-frame future
+            route, valid = batch["route"].to(fut.device), batch["route_valid"].to(fut.device)
+            fut = with_heading(ego_to_route(fut[..., :2].double(), route.double(), valid))
+        fut = fut.cpu().double().numpy()
         codes = torch.from_numpy(encode_codes(fut, self.codebook.cpu().numpy())).to(batch["future"].device)
         ok = torch.from_numpy(step_valid(batch["future_valid"].cpu().numpy())).to(codes.device)
         return codes, ok
@@ -320,7 +325,10 @@ class ARTokensModel(LaPlaModel):
     def forward(self, batch: dict, with_vqa: bool = False) -> dict:
         """Greedy KV-cached decoding -> {"candidates": (B, 1, T, 3), "tokens": (B, T) token ids}."""
         codes = self.generate(batch)["codes"]
-        return {"candidates": self.decode_codes(codes), "tokens": codes + self.base_vocab}
+        candidates = self.decode_codes(codes)
+        if self.params.plan_frame == "route":  # the tokens are route-frame motions (action_targets)
+            candidates = self.plan_in_ego_frame(candidates, batch)
+        return {"candidates": candidates, "tokens": codes + self.base_vocab}
 
     # ------------------------------------------------------------------ state
     def parameter_counts(self) -> dict[str, int]:

@@ -61,3 +61,44 @@ def route_to_ego(xy: torch.Tensor, route: torch.Tensor, valid: torch.Tensor) -> 
     out = start + along * gather(tangent) + offset[..., None] * gather(normal)
     out = torch.where(valid.reshape(b, 1, 1), out, flat)
     return out.reshape(xy.shape)
+
+
+SEARCH_BACK_M, SEARCH_AHEAD_M = 2.0, 25.0  # the window of arc length searched from the previous waypoint's
+
+
+def ego_to_route(xy: torch.Tensor, route: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """The inverse of :func:`route_to_ego` for a trajectory: (B, T, 2) ego-frame waypoints in
+    driving order -> (B, T, 2) (arc length, left offset) of each one's closest point on the same
+    smoothed, extended route polyline (the first and last segments unbounded, as the forward warp
+    extends them). Each waypoint is searched within [s - SEARCH_BACK_M, s + SEARCH_AHEAD_M] of the
+    previous one's arc length s (0 for the first), as :meth:`lapla.data.route.Route.project` tracks
+    progress, so a route that loops back near itself is not cut short. For waypoints closer to the
+    route than its curvature radius the two warps are each other's inverse. Used for targets (the
+    ``ar_tokens`` baseline's action tokens), so it carries no gradient."""
+    with torch.no_grad():
+        line = route_polyline(route.to(xy.dtype))  # B, M, 2
+        seg = line[:, 1:] - line[:, :-1]  # B, S, 2
+        length = torch.linalg.norm(seg, dim=-1).clamp(min=1e-6)  # B, S
+        station = torch.cat([torch.zeros_like(length[:, :1]), torch.cumsum(length, dim=-1)], dim=-1)
+        tangent = seg / length[..., None]
+        normal = torch.stack([-tangent[..., 1], tangent[..., 0]], dim=-1)
+        lo = torch.zeros_like(length)
+        lo[:, 0] = -torch.inf  # before the start: along the first segment
+        hi = torch.ones_like(length)
+        hi[:, -1] = torch.inf  # past the end: along the last segment
+        rows = torch.arange(xy.shape[0], device=xy.device)
+        s_prev = torch.zeros_like(length[:, 0])
+        out = []
+        for p in xy.unbind(1):  # B, 2
+            rel = p[:, None] - line[:, :-1]  # B, S, 2
+            t = torch.minimum(torch.maximum((rel * seg).sum(-1) / length**2, lo), hi)
+            dist = torch.linalg.norm(rel - t[..., None] * seg, dim=-1)
+            s_seg = station[:, :-1] + t * length
+            window = (s_seg >= s_prev[:, None] - SEARCH_BACK_M) & (s_seg <= s_prev[:, None] + SEARCH_AHEAD_M)
+            window[:, 0] |= ~window.any(1)  # nothing in the window (a waypoint far off): the first segment
+            k = dist.masked_fill(~window, torch.inf).argmin(1)
+            s = s_seg[rows, k]
+            offset = (rel[rows, k] * normal[rows, k]).sum(-1)
+            out.append(torch.stack([s, offset], dim=-1))
+            s_prev = s
+        return torch.where(valid.reshape(-1, 1, 1), torch.stack(out, dim=1), xy)
