@@ -41,7 +41,7 @@ extract:
     noise_steer: 0.3                 # largest offset of the normalised steering
     noise_rate_hz: 0.1               # bursts per second; frames whose future holds one are dropped
     noise_burst_s: [0.5, 1.5]
-    route_anchor: ego                # where the frames' route starts: ego (the ego) | lane (its lane's centre, as a map route)
+    route_anchor: lane               # where the frames' route starts: lane (its lane's centre, as a map route; README) | ego (the ego)
     expert_lane_change: false        # the IDM expert keeps its lane (true: MetaDrive's IDM, which changes lanes to pass)
     workers: 2                       # processes over the maps (the output depends on this number)
   nuscenes:
@@ -102,6 +102,7 @@ vla:                               # the LaPla VLA fine-tuning (finetune stage);
   deterministic: true              # N = 1, zero perturbation: the paper's closed-loop deployment
   tune: full                       # full (the embedded random backbone) | lora (the paper's recipe, a real checkpoint)
   route_tokens: 8                  # beyond the paper: route points 5..40 m ahead as tokens; 0 = command only
+  plan_frame: route                # beyond the paper: the decoded plan read as (arc length, left offset) along the route; ego = the paper
   select: score                    # score (learned selector) | medoid | mean | first: the candidate Planner.plan returns
   smooth_l1_beta: 0.5
   vqa_weight: 0.1                  # lambda
